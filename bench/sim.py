@@ -8,14 +8,17 @@
    one and all together, preprocessing and inference
 3. `rolle eval` speed in simulated seconds per wall and per CPU second: the expert,
    and a model in the loop with every realism feature on and with all of them off
-   (target >= 12x real time on one core); an untrained PilotNet is exported when no
-   model is given and torch is installed
+   (target >= 12x real time on one core), the first eval of a world (which builds it)
+   and the next (which reads it from the world cache, in a temporary folder here);
+   an untrained PilotNet is exported when no model is given and torch is installed
 4. with --suite: the robustness suite's wall time on the available cores
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import statistics
 import sys
 import tempfile
@@ -30,6 +33,8 @@ sys.path.insert(0, str(ROOT))
 from rolle.config import Config  # noqa: E402
 from rolle.hardware import started_actuators  # noqa: E402
 from rolle.pipeline.preprocess import crop_rows, preprocess  # noqa: E402
+from rolle.sim import world as world_mod  # noqa: E402
+from rolle.sim import worldcache  # noqa: E402
 from rolle.sim.scoring import evaluate  # noqa: E402
 from rolle.sim.simulator import Simulator  # noqa: E402
 from rolle.sim.track import load_track, shipped_tracks  # noqa: E402
@@ -117,16 +122,22 @@ def bench_frame_costs(track, model: str | None, n: int) -> None:
         )
 
 
-def bench_eval(track, seconds: float, model: str | None, realism: bool) -> None:
+def bench_eval(track, seconds: float, model: str | None, realism: bool, cached: bool) -> None:
+    """One eval as a new process would run it: the world built (`cached` False: the
+    world cache emptied first) or read from the world cache."""
     cfg = Config() if realism else Config().replace(sim=OFF | {"latency": False})
+    world_mod._CACHE.clear()
+    if not cached:
+        shutil.rmtree(worldcache.cache_dir(), ignore_errors=True)
     t0, c0 = time.perf_counter(), time.process_time()
     result = evaluate(cfg, track, seconds, seed=0, model=model)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     who = "expert" if model is None else f"model {Path(model).name}"
     how = "every realism feature on" if realism else "realism off"
+    start = "world from the cache" if cached else "world build"
     print(
         f"eval {who}, {how}: {seconds:g} simulated s in {wall:.2f} s wall ({cpu:.2f} s CPU, "
-        f"world build included) = {seconds / wall:.1f}x real time ({seconds / cpu:.1f}x per "
+        f"{start} included) = {seconds / wall:.1f}x real time ({seconds / cpu:.1f}x per "
         f"CPU second); autonomy {result.autonomy}, {result.interventions} interventions"
     )
 
@@ -168,6 +179,8 @@ def main() -> None:
     ap.add_argument("--suite-seconds", type=float, default=60.0, help="seconds per suite cell")
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    caches = tempfile.mkdtemp(prefix="rolle-bench-worlds-")
+    os.environ[worldcache.ENV] = caches  # never the user's own cache
     track = load_track(args.track)
     print(
         f"track {track.name}: {track.length:.1f} m, width {track.width:g} m, "
@@ -178,12 +191,14 @@ def main() -> None:
         model = args.model or untrained_model(Path(tmp))
         print("per frame (median CPU time):")
         bench_frame_costs(track, model, args.frames)
-        bench_eval(track, args.seconds * 5, None, realism=True)
+        bench_eval(track, args.seconds * 5, None, realism=True, cached=False)
         if model:
-            bench_eval(track, args.seconds, model, realism=True)
-            bench_eval(track, args.seconds, model, realism=False)
+            bench_eval(track, args.seconds, model, realism=True, cached=False)
+            bench_eval(track, args.seconds, model, realism=True, cached=True)
+            bench_eval(track, args.seconds, model, realism=False, cached=True)
         if args.suite:
             bench_suite(model, args.suite_seconds)
+    shutil.rmtree(caches, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +22,22 @@ from rolle.hardware import build
 from rolle.hw.fakebus import FakeBus
 
 TOKEN = "test-token-0123456789"
+
+_WORLDS: str | None = None
+
+
+def pytest_configure(config):
+    """Built worlds go to a folder of this session's (and its subprocesses'), never the
+    user's ~/.cache; tests of the cache itself point it elsewhere."""
+    global _WORLDS
+    if "ROLLE_WORLD_CACHE" not in os.environ:
+        _WORLDS = tempfile.mkdtemp(prefix="rolle-test-worlds-")
+        os.environ["ROLLE_WORLD_CACHE"] = _WORLDS
+
+
+def pytest_unconfigure(config):
+    if _WORLDS is not None:
+        shutil.rmtree(_WORLDS, ignore_errors=True)
 
 
 def daemon_config(tmp_path: Path, **sections) -> Config:

@@ -192,25 +192,16 @@ class World:
         *,
         randomize: bool = False,
         unseen: bool = False,
+        image: np.ndarray | None = None,
     ) -> None:
+        """`image`: this world's map as an earlier build made it (see worldcache); the
+        look, the props and the transforms are drawn again, which is cheap."""
         self.track = track
         rng = np.random.default_rng([seed, 0x6C61776E])  # a stream of its own: "lawn"
         self.look = draw_random_look(rng, unseen) if randomize else Look.draw(rng)
         self.randomized = randomize
-        x0, y0, x1, y1 = track.bounds(MARGIN_M + track.width / 2)
-        area = (x1 - x0) * (y1 - y0)
-        res = max(BASE_RES_M, math.sqrt(area / MAX_PIXELS), max(x1 - x0, y1 - y0) / MAX_SIDE)
-        self.res, self.x0, self.y1 = res, x0, y1
-        self.size = (int(math.ceil((x1 - x0) / res)), int(math.ceil((y1 - y0) / res)))  # w, h
+        self.res, self.x0, self.y1, self.size = World.geometry(track)
         light = np.asarray(self.look.light_bgr, np.float32)
-        image = self._lawn(rng, light)
-        if self.look.flowers or self.look.leaves:
-            self._lawn_litter(np.random.default_rng([seed, 0x6C697474]), image, light)
-        vv, uu, tiles, alpha = self._path(rng)
-        lawn = image[vv, uu].astype(np.float32)
-        image[vv, uu] = np.clip(lawn + alpha[:, None] * (tiles * light - lawn), 0, 255).astype(
-            np.uint8
-        )
         self.props = None
         if self.look.props > 0:
             from rolle.sim.props import Props
@@ -220,11 +211,40 @@ class World:
                 track,
                 self.look.props,  # "prop"
             )
-        if shadows:
-            image = self._cast_shadows(rng, image)
-        image.setflags(write=False)  # shared between simulators: see world_for
+        if image is not None:
+            if image.shape != (self.size[1], self.size[0], 3) or image.dtype != np.uint8:
+                raise ValueError(
+                    f"a map of {image.shape} {image.dtype} is not this world's "
+                    f"{self.size[1]}x{self.size[0]}x3 uint8"
+                )
+        else:
+            image = self._build(rng, seed, light, shadows)
+        if image.flags.writeable:
+            image.setflags(write=False)  # shared between simulators: see world_for
         self.image = image
         self.border_bgr = tuple(float(c) * 0.95 for c in np.asarray(self.look.lawn_bgr) * light)
+
+    @staticmethod
+    def geometry(track: Track) -> tuple[float, float, float, tuple[int, int]]:
+        """The map's metres per pixel, its west and north edges, and its (width, height)."""
+        x0, y0, x1, y1 = track.bounds(MARGIN_M + track.width / 2)
+        area = (x1 - x0) * (y1 - y0)
+        res = max(BASE_RES_M, math.sqrt(area / MAX_PIXELS), max(x1 - x0, y1 - y0) / MAX_SIDE)
+        size = (int(math.ceil((x1 - x0) / res)), int(math.ceil((y1 - y0) / res)))
+        return res, x0, y1, size
+
+    def _build(self, rng: np.random.Generator, seed: int, light, shadows: bool) -> np.ndarray:
+        image = self._lawn(rng, light)
+        if self.look.flowers or self.look.leaves:
+            self._lawn_litter(np.random.default_rng([seed, 0x6C697474]), image, light)
+        vv, uu, tiles, alpha = self._path(rng)
+        lawn = image[vv, uu].astype(np.float32)
+        image[vv, uu] = np.clip(lawn + alpha[:, None] * (tiles * light - lawn), 0, 255).astype(
+            np.uint8
+        )
+        if shadows:
+            image = self._cast_shadows(rng, image)
+        return image
 
     # -- transforms --
 
@@ -474,6 +494,24 @@ def _ellipse(a: int, b: int, angle_deg: float) -> np.ndarray:
     return np.stack([dv - a, du - a], 1)
 
 
+def _from_disk_or_built(
+    track: Track, seed: int, shadows: bool, randomize: bool, unseen: bool
+) -> World:
+    """The World, its map read from the disk cache when an earlier process built it."""
+    from rolle.sim import worldcache
+
+    name = worldcache.key(
+        track.xy, track.width, seed, shadows=shadows, randomize=randomize, unseen=unseen
+    )
+    w, h = World.geometry(track)[3]
+    image = worldcache.load(name, (h, w, 3))
+    if image is not None:
+        return World(track, seed, shadows, randomize=randomize, unseen=unseen, image=image)
+    world = World(track, seed, shadows, randomize=randomize, unseen=unseen)
+    worldcache.store(name, world.image)
+    return world
+
+
 _CACHE: OrderedDict[tuple, World] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 CACHED_WORLDS = 2
@@ -487,7 +525,8 @@ def world_for(
     unseen: bool = False,
 ) -> World:
     """The World for a track and seed, shared with earlier callers in this process: an
-    evaluation loop or a test suite need not build the same garden twice."""
+    evaluation loop or a test suite need not build the same garden twice; and kept on
+    disk (rolle.sim.worldcache), so the next process need not either."""
     key = (
         hashlib.sha1(track.xy.tobytes()).hexdigest(),
         track.width,
@@ -501,7 +540,7 @@ def world_for(
         if world is not None:
             _CACHE.move_to_end(key)
             return world
-    world = World(track, seed, shadows, randomize=randomize, unseen=unseen)
+    world = _from_disk_or_built(track, seed, shadows, randomize, unseen)
     with _CACHE_LOCK:
         _CACHE[key] = world
         while len(_CACHE) > CACHED_WORLDS:
