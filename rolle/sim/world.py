@@ -263,9 +263,13 @@ class World:
         clumps = noise(rng, (h, w), 0.12 * px_m)
         # Grass blades: short strokes, from a tile of noise (drawing 10^7 normals is slow).
         tile = cv2.blur(rng.standard_normal((512, 512), dtype=np.float32), (1, 3))
-        blades = np.tile(tile, (h // 512 + 1, w // 512 + 1))[:h, :w]
-        bright = cv2.addWeighted(patches, 0.10, clumps, 0.08, 1.0)
-        bright = cv2.scaleAdd(blades, 0.15, bright)
+        # Map-sized temporaries are reused in place (dst=): at 12.8 Mpx each costs 51 MB
+        # and, new, the kernel's page faults: a fresh process built a garden twice as slowly.
+        bright = cv2.addWeighted(patches, 0.10, clumps, 0.08, 1.0, dst=clumps)
+        strip = np.tile(tile, (1, w // 512 + 1))[:, :w]  # one band of blades, 512 rows
+        for top in range(0, h, 512):
+            band = bright[top : top + 512]
+            cv2.scaleAdd(strip[: len(band)], 0.15, band, dst=band)
         if self.look.stripes:  # mowing stripes about half a metre wide, soft-edged
             a = float(rng.uniform(0, math.pi))
             u = np.arange(0, w, 4, dtype=np.float32) * self.res
@@ -273,7 +277,8 @@ class World:
             phase = (u * math.cos(a) + v * math.sin(a)) / 0.5
             band = np.where(np.floor(phase) % 2 == 0, np.float32(0.06), np.float32(-0.06))
             bright += cv2.resize(band, (w, h), interpolation=cv2.INTER_LINEAR)
-        dry = np.maximum(patches, 0) * np.float32(18)  # yellowing where it is dry
+        dry = np.maximum(patches, 0, out=patches)  # yellowing where it is dry
+        dry *= np.float32(18)
         base = np.asarray(self.look.lawn_bgr, np.float32) * light
         # dst = bright * colour + dry * (-0.5, 0, 1) * light, saturated straight into uint8
         b = cv2.addWeighted(bright, float(base[0]), dry, -0.5 * float(light[0]), 0, dtype=cv2.CV_8U)
