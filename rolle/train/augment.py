@@ -9,7 +9,13 @@ need to go back to the full camera frame, and a batch costs a few milliseconds.
 - shadow: darken one side of a random line across the frame (the paper's);
 - brightness: scale the whole frame's light;
 - shift: move the picture sideways a few pixels and correct steering, which
-  approximates a small heading error and teaches the way back.
+  approximates a small heading error and teaches the way back;
+- tilt: move the picture up or down a few rows, steering unchanged: a camera knocked
+  a few degrees up or down on its mount. Turning a camera about its horizontal axis
+  moves the whole picture alike whatever the depth (to first order in the angle), so
+  this is the same scene from the same car, and the right steering is the same. The
+  rows that come into view are the edge row repeated (the stored frames hold only the
+  crop); about 1.6 model rows a degree with the default camera and crop.
 
 Darkening by f is done as RGB scaling would do it: Y times f, and U and V pulled
 towards their neutral 128 by the same f, since YUV is linear in RGB.
@@ -32,13 +38,20 @@ class Augment:
     shadow_factor: tuple[float, float] = (0.45, 0.85)
     shift_px: int = 8  # in the 200-pixel-wide model input
     shift_steering_per_px: float = 0.005  # steering added per pixel the picture moves right
+    tilt_px: int = 5  # rows up or down in the 66-row input: about +-3 degrees of camera pitch
+    tilt_p: float = 0.5  # share of the frames tilted (the rest keep the camera as it was)
 
     def as_dict(self) -> dict:
         return asdict(self)
 
 
 NONE = Augment(
-    flip_p=0.0, brightness=(1.0, 1.0), shadow_p=0.0, shift_px=0, shift_steering_per_px=0.0
+    flip_p=0.0,
+    brightness=(1.0, 1.0),
+    shadow_p=0.0,
+    shift_px=0,
+    shift_steering_per_px=0.0,
+    tilt_px=0,
 )
 
 
@@ -85,6 +98,23 @@ def shift(x: np.ndarray, px: np.ndarray) -> np.ndarray:
     return out
 
 
+def tilt(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Move each frame's picture rows[i] rows down (negative: up), repeating the edge row."""
+    h = x.shape[-2]
+    out = np.empty_like(x)
+    for i, s in enumerate(int(v) for v in rows):
+        s = max(-h + 1, min(h - 1, s))
+        if s > 0:
+            out[i, ..., s:, :] = x[i, ..., : h - s, :]
+            out[i, ..., :s, :] = x[i, ..., :1, :]
+        elif s < 0:
+            out[i, ..., : h + s, :] = x[i, ..., -s:, :]
+            out[i, ..., h + s :, :] = x[i, ..., -1:, :]
+        else:
+            out[i] = x[i]
+    return out
+
+
 def augment_batch(
     x: np.ndarray, y: np.ndarray, rng: np.random.Generator, aug: Augment
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -94,6 +124,11 @@ def augment_batch(
         px = rng.integers(-aug.shift_px, aug.shift_px + 1, size=n)
         x = shift(x, px)
         y = y + px.astype(np.float32) * np.float32(aug.shift_steering_per_px)
+    if aug.tilt_px > 0:
+        rows = rng.integers(-aug.tilt_px, aug.tilt_px + 1, size=n)
+        if aug.tilt_p < 1.0:
+            rows[rng.random(n) >= aug.tilt_p] = 0
+        x = tilt(x, rows)
     if aug.flip_p > 0:
         flip(x, y, rng.random(n) < aug.flip_p)
     lo, hi = aug.brightness
