@@ -88,6 +88,11 @@ def eval_command(args) -> int:
         raise UserError("say who drives: --model FILE.onnx or --expert")
     track = load_track(args.track or DEFAULT_TRACK)
     seed = 0 if args.seed is None else args.seed
+    import cv2
+
+    # One core, as the suite's cells: a second OpenCV thread on frames this small bought 2%
+    # of wall time for 25% more CPU (/usr/bin/time on `rolle eval --track paper --seconds 60`).
+    cv2.setNumThreads(1)
     result = evaluate(cfg, track, seconds, seed, None if args.expert else args.model)
     print(json.dumps(result.to_dict()), flush=True)
     return 0
