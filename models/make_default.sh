@@ -36,9 +36,10 @@ DATA=""
 for run in oval-1 oval-2 paper-3 paper-4 sbend-5 sbend-6; do DATA="$DATA $WORK/data/$run/runs"; done
 for seed in $TRAIN_SEEDS; do DATA="$DATA $WORK/data/random-$seed-$seed/runs"; done
 
-# The paper's recipe (80/20 split in blocks of time, Adam, lr 1e-4, augmented batches),
-# a little longer for the wider data: 12 epochs of 25,000 samples.
-$NICE rolle train $DATA --out "$OUT" --epochs 12 --samples-per-epoch 25000 --lr 1e-4 --batch 64 --val-split 0.2 --seed 0
+# The paper's recipe (80/20 split in blocks of time, Adam, lr 1e-4, augmented batches, with
+# rolle train's default augmentation, the camera tilt included), longer for the wider data:
+# 20 epochs of 25,000 samples.
+$NICE rolle train $DATA --out "$OUT" --epochs 20 --samples-per-epoch 25000 --lr 1e-4 --batch 64 --val-split 0.2 --seed 0
 
 # Evaluation, 1: the robustness suite on the shipped tracks (the table in docs/simulator.md).
 REPORT=${OUT%.onnx}
@@ -48,6 +49,7 @@ $NICE rolle eval --suite --model "$OUT" --seconds 60 --json "$REPORT.suite.json"
 python models/make_tracks.py --out "$WORK/unseen" $UNSEEN_SEEDS
 python models/make_tracks.py --out "$WORK/unseen" --width 0.8 $NARROW_SEEDS
 $NICE rolle eval --suite --model "$OUT" --tracks "$WORK/unseen" --seconds 60 --json "$REPORT.suite-unseen.json" > "$REPORT.suite-unseen.txt"
+python models/suite_table.py "$REPORT.suite-unseen.json"  # per condition, as in models/README.md
 
 # 3: the highest throttle it holds on every shipped track, with the expert's laps beside it.
 for throttle in 0.4 0.5 0.6 0.7 0.8 0.9 1.0; do
