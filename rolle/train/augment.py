@@ -100,19 +100,9 @@ def shift(x: np.ndarray, px: np.ndarray) -> np.ndarray:
 
 def tilt(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """Move each frame's picture rows[i] rows down (negative: up), repeating the edge row."""
-    h = x.shape[-2]
-    out = np.empty_like(x)
-    for i, s in enumerate(int(v) for v in rows):
-        s = max(-h + 1, min(h - 1, s))
-        if s > 0:
-            out[i, ..., s:, :] = x[i, ..., : h - s, :]
-            out[i, ..., :s, :] = x[i, ..., :1, :]
-        elif s < 0:
-            out[i, ..., : h + s, :] = x[i, ..., -s:, :]
-            out[i, ..., h + s :, :] = x[i, ..., -1:, :]
-        else:
-            out[i] = x[i]
-    return out
+    # The sideways shift on the frames with rows and columns swapped: its output keeps the
+    # swapped view's memory layout, so swapping back gives an ordinary C-ordered batch.
+    return shift(x.swapaxes(-1, -2), rows).swapaxes(-1, -2)
 
 
 def augment_batch(
