@@ -41,7 +41,13 @@ def main(argv=None) -> int:
     if len(args) != 1:
         print("usage: python models/suite_table.py SUITE.json", file=sys.stderr)
         return 2
-    print("\n".join(table(json.loads(Path(args[0]).read_text(encoding="utf-8")))))
+    try:
+        suite = json.loads(Path(args[0]).read_text(encoding="utf-8"))
+        rows = table(suite)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        print(f"suite_table: {args[0]}: not a suite's JSON ({exc})", file=sys.stderr)
+        return 2
+    print("\n".join(rows))
     return 0
 
 
