@@ -185,7 +185,7 @@ def train_command(args) -> int:
 
     from rolle.train import device as devices
     from rolle.train.data import TAKEOVER_WEIGHT, load_dataset
-    from rolle.train.export import OPSET, export_onnx
+    from rolle.train.export import OPSET, export_onnx, model_metadata
     from rolle.train.model import PilotNet, parameter_count
     from rolle.train.progress import Progress, clock
     from rolle.train.report import write_report
@@ -258,14 +258,7 @@ def train_command(args) -> int:
         bar.close()
 
     created = datetime.now(UTC).astimezone().isoformat(timespec="seconds")
-    metadata = {
-        "rolle.version": __version__,
-        "rolle.preprocess.crop_top": str(cfg.preprocess.crop_top),
-        "rolle.preprocess.crop_bottom": str(cfg.preprocess.crop_bottom),
-        "rolle.seed": str(settings.seed),
-        "rolle.created": created,
-    }
-    diff = export_onnx(result.model, out, metadata)
+    diff = export_onnx(result.model, out, model_metadata(cfg.preprocess, settings.seed, created))
 
     per_run = {}
     for i, src in enumerate(data.sources):

@@ -43,7 +43,6 @@ from pathlib import Path
 
 import numpy as np
 
-from rolle import __version__
 from rolle.cliargs import positive_float, positive_int
 from rolle.config import Config, PreprocessConfig, load
 from rolle.errors import UserError
@@ -291,19 +290,9 @@ def _starting_from(trainer, state: dict):
 
 
 def export(model, out: Path, crop: PreprocessConfig, seed: int, round_no: int) -> None:
-    from datetime import UTC, datetime
+    from rolle.train.export import export_onnx, model_metadata
 
-    from rolle.train.export import export_onnx
-
-    metadata = {
-        "rolle.version": __version__,
-        "rolle.preprocess.crop_top": str(crop.crop_top),
-        "rolle.preprocess.crop_bottom": str(crop.crop_bottom),
-        "rolle.seed": str(seed),
-        "rolle.created": datetime.now(UTC).astimezone().isoformat(timespec="seconds"),
-        "rolle.dagger.round": str(round_no),
-    }
-    export_onnx(model, out, metadata)
+    export_onnx(model, out, model_metadata(crop, seed, **{"rolle.dagger.round": str(round_no)}))
 
 
 def run_dagger(

@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import os
 import warnings
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,8 @@ import onnx
 import onnxruntime as ort
 import torch
 
+from rolle import __version__
+from rolle.config import PreprocessConfig
 from rolle.pipeline.preprocess import INPUT_SHAPE
 
 OPSET = 17
@@ -27,6 +30,22 @@ INPUT_NAME, OUTPUT_NAME = "yuv", "steering"
 
 class ExportError(RuntimeError):
     """The ONNX file would not drive like the trained model: a bug, never the user's."""
+
+
+def model_metadata(
+    crop: PreprocessConfig, seed: int, created: str | None = None, **extra: str
+) -> dict[str, str]:
+    """What an exported model carries: the crop it was trained with (the autopilot drives it
+    with that crop: rolle.pipeline.model reads it), the seed, when, and which RollE made it."""
+    created = created or datetime.now(UTC).astimezone().isoformat(timespec="seconds")
+    return {
+        "rolle.version": __version__,
+        "rolle.preprocess.crop_top": str(crop.crop_top),
+        "rolle.preprocess.crop_bottom": str(crop.crop_bottom),
+        "rolle.seed": str(seed),
+        "rolle.created": created,
+        **extra,
+    }
 
 
 def to_onnx_bytes(model: torch.nn.Module, metadata: dict[str, str] | None = None) -> bytes:
