@@ -9,7 +9,6 @@ numpy Generator, so a seed is a place and a time of day.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import threading
 from collections import OrderedDict
@@ -18,6 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from rolle.sim import worldcache
 from rolle.sim.track import Track
 
 MARGIN_M = 3.0  # lawn around the track's bounding box
@@ -268,8 +268,8 @@ class World:
         bright = cv2.addWeighted(patches, 0.10, clumps, 0.08, 1.0, dst=clumps)
         strip = np.tile(tile, (1, w // 512 + 1))[:, :w]  # one band of blades, 512 rows
         for top in range(0, h, 512):
-            band = bright[top : top + 512]
-            cv2.scaleAdd(strip[: len(band)], 0.15, band, dst=band)
+            rows = bright[top : top + 512]
+            cv2.scaleAdd(strip[: len(rows)], 0.15, rows, dst=rows)
         if self.look.stripes:  # mowing stripes about half a metre wide, soft-edged
             a = float(rng.uniform(0, math.pi))
             u = np.arange(0, w, 4, dtype=np.float32) * self.res
@@ -499,25 +499,18 @@ def _ellipse(a: int, b: int, angle_deg: float) -> np.ndarray:
     return np.stack([dv - a, du - a], 1)
 
 
-def _from_disk_or_built(
-    track: Track, seed: int, shadows: bool, randomize: bool, unseen: bool
-) -> World:
+def _from_disk_or_built(name: str, track: Track, seed: int, **switches: bool) -> World:
     """The World, its map read from the disk cache when an earlier process built it."""
-    from rolle.sim import worldcache
-
-    name = worldcache.key(
-        track.xy, track.width, seed, shadows=shadows, randomize=randomize, unseen=unseen
-    )
     w, h = World.geometry(track)[3]
     image = worldcache.load(name, (h, w, 3))
     if image is not None:
-        return World(track, seed, shadows, randomize=randomize, unseen=unseen, image=image)
-    world = World(track, seed, shadows, randomize=randomize, unseen=unseen)
+        return World(track, seed, image=image, **switches)
+    world = World(track, seed, **switches)
     worldcache.store(name, world.image)
     return world
 
 
-_CACHE: OrderedDict[tuple, World] = OrderedDict()
+_CACHE: OrderedDict[str, World] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 CACHED_WORLDS = 2
 
@@ -531,23 +524,18 @@ def world_for(
 ) -> World:
     """The World for a track and seed, shared with earlier callers in this process: an
     evaluation loop or a test suite need not build the same garden twice; and kept on
-    disk (rolle.sim.worldcache), so the next process need not either."""
-    key = (
-        hashlib.sha1(track.xy.tobytes()).hexdigest(),
-        track.width,
-        int(seed),
-        bool(shadows),
-        bool(randomize),
-        bool(unseen),
-    )
+    disk (rolle.sim.worldcache), so the next process need not either. Both caches go by
+    the same key."""
+    switches = {"shadows": bool(shadows), "randomize": bool(randomize), "unseen": bool(unseen)}
+    name = worldcache.key(track.xy, track.width, seed, **switches)
     with _CACHE_LOCK:
-        world = _CACHE.get(key)
+        world = _CACHE.get(name)
         if world is not None:
-            _CACHE.move_to_end(key)
+            _CACHE.move_to_end(name)
             return world
-    world = _from_disk_or_built(track, seed, shadows, randomize, unseen)
+    world = _from_disk_or_built(name, track, int(seed), **switches)
     with _CACHE_LOCK:
-        _CACHE[key] = world
+        _CACHE[name] = world
         while len(_CACHE) > CACHED_WORLDS:
             _CACHE.popitem(last=False)
     return world
