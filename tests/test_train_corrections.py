@@ -124,6 +124,24 @@ def test_the_weights_really_move_what_the_model_learns():
     assert learnt[3.0] == pytest.approx(0.4, abs=0.08)  # (3 * 0.6 - 0.2) / 4
 
 
+def test_a_warm_start_begins_from_the_given_weights():
+    # With a learning rate of 0 nothing moves: the result is exactly where training began.
+    from rolle.train.model import PilotNet
+
+    rng = np.random.default_rng(1)
+    n = 64
+    images = rng.integers(0, 255, (n, 3, 66, 200), dtype=np.uint8)
+    steering = rng.uniform(-0.5, 0.5, n).astype(np.float32)
+    data = Dataset(images, steering, np.zeros(n, np.int32), np.arange(n) / 20.0, [{}])
+    torch.manual_seed(123)
+    init = PilotNet().state_dict()
+    settings = Settings(epochs=1, samples_per_epoch=64, batch=32, lr=0.0, augment=NONE)
+    warm = train(data, settings, init=init).model.state_dict()
+    fresh = train(data, settings).model.state_dict()
+    assert all(torch.equal(warm[k], init[k]) for k in init)
+    assert not all(torch.equal(fresh[k], init[k]) for k in init)
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("data")

@@ -250,8 +250,6 @@ def initial_weights(model_path: str | Path) -> dict | None:
 
 def train_round(data, settings: TrainSettings, seed: int, init: dict | None = None):
     """Train PilotNet on the aggregate (from `init` weights when given); trainer.Result."""
-    import contextlib
-
     from rolle.train import trainer
 
     s = trainer.Settings(
@@ -262,31 +260,7 @@ def train_round(data, settings: TrainSettings, seed: int, init: dict | None = No
         val_split=settings.val_split,
         seed=seed,
     )
-    with _starting_from(trainer, init) if init is not None else contextlib.nullcontext():
-        return trainer.train(data, s)
-
-
-def _starting_from(trainer, state: dict):
-    """trainer.train builds a fresh PilotNet; for a warm start it gets these weights.
-    (An experiment's shim: trainer.train has no parameter for initial weights.)"""
-    import contextlib
-
-    @contextlib.contextmanager
-    def patched():
-        original = trainer.PilotNet
-
-        def warm():
-            net = original()
-            net.load_state_dict(state)
-            return net
-
-        trainer.PilotNet = warm
-        try:
-            yield
-        finally:
-            trainer.PilotNet = original
-
-    return patched()
+    return trainer.train(data, s, init=init)
 
 
 def export(model, out: Path, crop: PreprocessConfig, seed: int, round_no: int) -> None:

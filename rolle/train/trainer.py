@@ -89,15 +89,21 @@ def train(
     on_batch: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[int, float, float, float], None] | None = None,
     device: torch.device | str = "cpu",
+    init: dict | None = None,
 ) -> Result:
-    """Train PilotNet on a dataset. on_batch(epoch, samples_done, running_mse); on_epoch(epoch, train, val, s)."""
+    """Train PilotNet on a dataset. on_batch(epoch, samples_done, running_mse); on_epoch(epoch, train, val, s).
+
+    `init`: a PilotNet state dict to start from (a warm start) instead of fresh weights."""
     started = time.monotonic()
     train_idx, val_idx = time_block_split(
         data.run, data.timestamps, settings.val_split, settings.seed
     )
     rng = np.random.default_rng(settings.seed)
     torch.manual_seed(settings.seed)
-    model = PilotNet().to(device, memory_format=LAYOUT)
+    model = PilotNet()
+    if init is not None:
+        model.load_state_dict(init)
+    model = model.to(device, memory_format=LAYOUT)
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
     weights = balance_weights(data.steering[train_idx]) if settings.balance else None
 
