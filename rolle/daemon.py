@@ -37,6 +37,8 @@ from rolle.sdnotify import Notifier, watchdog_task
 from rolle.threads import OwnThread
 
 log = logging.getLogger("rolle.daemon")
+# How long a stopping daemon waits for its camera and JPEG threads (a world build is <= 2 s).
+EXIT_GRACE_S = 3.0
 
 
 class _Shutdown(Exception):
@@ -248,6 +250,13 @@ class Daemon:
             self._camera_thread.shutdown(wait=False, cancel_futures=True)
             self._encoder_thread.shutdown(wait=False, cancel_futures=True)
             car.safe_stop()  # the very last bus writes: neutral
+            # Let a call still running in OpenCV (a world being built, a frame encoded)
+            # finish, a little while: the interpreter's exit ends daemon threads inside C++
+            # code with an abort ("FATAL: exception not rethrown", exit -6). Bounded, so a
+            # stuck camera still cannot keep a stopped daemon alive; the car is at neutral.
+            for t in (self._camera_thread, self._encoder_thread):
+                if not await asyncio.to_thread(t.join, EXIT_GRACE_S):
+                    log.warning("%s thread still busy at exit", t.name)
         return 0
 
 

@@ -63,6 +63,15 @@ class OwnThread(concurrent.futures.Executor):
         if wait:
             self._thread.join()
 
+    def join(self, timeout: float) -> bool:
+        """Wait at most `timeout` seconds for the thread to end (after shutdown); whether it did."""
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    @property
+    def name(self) -> str:
+        return self._thread.name
+
     @property
     def alive(self) -> bool:
         return self._thread.is_alive()
