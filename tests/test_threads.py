@@ -65,3 +65,12 @@ def test_a_process_that_joins_its_thread_in_opencv_exits_cleanly():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=90)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "True"
+
+
+async def test_a_stopping_daemon_waits_a_moment_for_its_camera_thread(start_daemon):
+    async with start_daemon() as d:
+        camera = d.daemon._camera_thread
+        camera.submit(threading.Event().wait, 1.0)  # a world still being built, say
+        d.daemon.request_stop()
+        await asyncio.wait_for(d.task, 15)
+        assert not camera.alive  # the call finished before the daemon returned
