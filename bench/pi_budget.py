@@ -116,7 +116,15 @@ def build_pilotnet(path: Path, seed: int = 0) -> Path:
                 strides=[stride, stride],
             )
         )
-        nodes.append(helper.make_node("Elu", [f"c{i}"], [f"e{i}"]))
+        if i < 2:  # the wide layers' ELU as rolle train exports it (rolle/train/model.py)
+            nodes += [
+                helper.make_node("Clip", [f"c{i}", "", const(f"zero{i}", 0.0)], [f"m{i}"]),
+                helper.make_node("Exp", [f"m{i}"], [f"x{i}"]),
+                helper.make_node("Sub", [f"x{i}", "one"], [f"s{i}"]),
+                helper.make_node("Max", [f"c{i}", f"s{i}"], [f"e{i}"]),
+            ]
+        else:
+            nodes.append(helper.make_node("Elu", [f"c{i}"], [f"e{i}"]))
         h, channels = f"e{i}", out
     nodes.append(helper.make_node("Flatten", [h], ["flat"], axis=1))
     h = "flat"

@@ -228,26 +228,6 @@ def _concat(a, b):
     )
 
 
-def initial_weights(model_path: str | Path) -> dict | None:
-    """A PilotNet state dict from an ONNX file `rolle train` wrote, or None for any other model."""
-    import onnx
-    import torch
-    from onnx import numpy_helper
-
-    from rolle.train.model import PilotNet
-
-    net = PilotNet()
-    want = net.state_dict()
-    try:
-        graph = onnx.load(str(model_path)).graph
-    except Exception:  # noqa: BLE001 - any unreadable file simply has no weights to reuse
-        return None
-    found = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
-    if set(want) - set(found) or any(found[k].shape != tuple(v.shape) for k, v in want.items()):
-        return None
-    return {k: torch.from_numpy(found[k].copy()) for k in want}
-
-
 def train_round(data, settings: TrainSettings, seed: int, init: dict | None = None):
     """Train PilotNet on the aggregate (from `init` weights when given); trainer.Result."""
     from rolle.train import trainer
@@ -289,6 +269,7 @@ def run_dagger(
     from rolle.sim.evaluate import autonomy
     from rolle.sim.track import load_track
     from rolle.train.data import load_dataset
+    from rolle.train.export import read_weights
 
     settings = settings or TrainSettings()
     out = Path(out)
@@ -297,7 +278,7 @@ def run_dagger(
     crop = validate_model(start_model).trained_preprocess or cfg.preprocess
     weight = settings.takeover_weight
     data = load_dataset(start_data, crop, takeover_weight=weight) if start_data else None
-    init = initial_weights(start_model) if settings.warm_start else None
+    init = read_weights(start_model) if settings.warm_start else None
     driver = Path(start_model)
     lines = []
     for k in range(1, rounds + 1):

@@ -4,6 +4,8 @@ Opset 17, batch dimension dynamic: input float32 [N, 3, 66, 200] named `yuv`,
 output float32 [N, 1] named `steering`. The exported bytes are loaded in
 onnxruntime (the same runtime the car uses) and compared with torch on random
 frames; only if every output agrees within 1e-4 is the file written, atomically.
+A PilotNet is exported in its faster graph form (rolle.train.model.for_export), and
+compared with the model as trained.
 """
 
 from __future__ import annotations
@@ -18,10 +20,12 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import torch
+from onnx import numpy_helper
 
 from rolle import __version__
 from rolle.config import PreprocessConfig
 from rolle.pipeline.preprocess import INPUT_SHAPE
+from rolle.train.model import PilotNet, for_export
 
 OPSET = 17
 TOLERANCE = 1e-4
@@ -49,7 +53,7 @@ def model_metadata(
 
 
 def to_onnx_bytes(model: torch.nn.Module, metadata: dict[str, str] | None = None) -> bytes:
-    model = model.eval()
+    model = for_export(model) if isinstance(model, PilotNet) else model.eval()
     example = torch.zeros(1, *INPUT_SHAPE)
     buf = io.BytesIO()
     with warnings.catch_warnings():
@@ -108,3 +112,32 @@ def export_onnx(
     tmp.write_bytes(data)
     os.replace(tmp, out)
     return diff
+
+
+def read_weights(path: str | os.PathLike) -> dict[str, torch.Tensor] | None:
+    """A PilotNet state dict from an ONNX file `rolle train` wrote (the exporter keeps the
+    parameters' names), or None for any other model or an unreadable file."""
+    want = PilotNet().state_dict()
+    try:
+        graph = onnx.load(str(path)).graph
+    except Exception:  # noqa: BLE001 - any unreadable file simply has no weights to reuse
+        return None
+    found = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    if set(want) - set(found) or any(found[k].shape != tuple(v.shape) for k, v in want.items()):
+        return None
+    return {k: torch.from_numpy(found[k].copy()) for k in want}
+
+
+def reexport(src: str | os.PathLike, dst: str | os.PathLike) -> float:
+    """Export a PilotNet file again with this exporter: the same weights and metadata, the
+    current graph form (an older RollE's model then runs as fast as a new one). Returns
+    the largest difference from the old file's outputs; ValueError if `src` is not a
+    model `rolle train` wrote."""
+    weights = read_weights(src)
+    if weights is None:
+        raise ValueError(f"{src} is not a PilotNet that rolle train wrote")
+    model = PilotNet()
+    model.load_state_dict(weights)
+    metadata = {p.key: p.value for p in onnx.load(str(src)).metadata_props}
+    export_onnx(model, dst, metadata)
+    return max_difference(model, Path(src).read_bytes())

@@ -8,14 +8,24 @@ connected 100, 50, 10, 1: 252,219 parameters.
 Training fits the raw output (an unbounded regression keeps gradients alive at
 full lock); in eval mode, and so in the exported ONNX, the output is clamped to
 [-1, 1]. The clamp adds no parameters.
+
+The exported graph computes the same function in a form onnxruntime runs faster
+(`for_export`): the ELU after each of the two widest layers is written with
+elementwise Min, Exp, Sub and Max, which it vectorises, instead of its Elu kernel.
 """
 
 from __future__ import annotations
+
+import copy
 
 import torch
 from torch import nn
 
 PARAMETERS = 252_219
+# The ELUs after the first two convolutions (24 x 31 x 98 and 36 x 14 x 47 values): there
+# onnxruntime's Elu kernel costs about a quarter of an inference. After the smaller layers
+# one kernel is cheaper than four, so they keep it.
+WIDE_ELUS = (1, 3)  # indices in PilotNet.features
 
 
 class PilotNet(nn.Module):
@@ -49,6 +59,26 @@ class PilotNet(nn.Module):
         if not self.training:
             y = y.clamp(-1.0, 1.0)
         return y
+
+
+class MaxExpELU(nn.Module):
+    """ELU (alpha 1) as max(x, exp(min(x, 0)) - 1): exp(x) - 1 <= x for every x, equal
+    at 0, so this is ELU itself, rounding aside. Used only in the exported graph."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(x, torch.exp(torch.clamp(x, max=0.0)) - 1.0)
+
+
+def for_export(model: PilotNet) -> PilotNet:
+    """A copy of a trained model in eval mode, its wide ELUs as MaxExpELU: the same
+    parameters under the same names (an exported file's weights read back as a state
+    dict), the same outputs, a faster graph."""
+    out = copy.deepcopy(model).eval()
+    for i in WIDE_ELUS:
+        if not isinstance(out.features[i], nn.ELU):
+            raise TypeError(f"features[{i}] is {type(out.features[i]).__name__}, not ELU")
+        out.features[i] = MaxExpELU()
+    return out
 
 
 def parameter_count(model: nn.Module) -> int:
