@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 from rolle.config import Config
 from rolle.hw.fakebus import FakeBus, output_us
@@ -56,16 +57,16 @@ class CarParams:
     front_grip: float = 0.9  # the front axle's share of mu: the front slides first (understeer)
     rolling_resistance: float = 0.015
 
-    @property
+    @cached_property  # read every physics step
     def max_steer_rad(self) -> float:
         return math.radians(self.max_steer_deg)
 
-    @property
+    @cached_property  # read every physics step
     def lf(self) -> float:
         """Centre of mass to the front axle."""
         return self.wheelbase_m * (1.0 - self.weight_front)
 
-    @property
+    @cached_property  # read every physics step
     def lr(self) -> float:
         """Centre of mass to the rear axle."""
         return self.wheelbase_m * self.weight_front

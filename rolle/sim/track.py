@@ -110,15 +110,21 @@ class Track:
                 break
         return i if best <= (0.75 * self.width) ** 2 else None
 
+    @cached_property
+    def _frames(self) -> list[tuple[float, ...]]:
+        """(x, y, tangent x, tangent y, normal x, normal y, s) of each point as plain floats."""
+        table = np.column_stack([self.xy, self.tangent, self.normal, self.s])
+        return [tuple(row) for row in table.tolist()]
+
     def locate(self, x: float, y: float, hint: int | None = None) -> tuple[int, float, float]:
         """(nearest index, arc length s, signed cross-track error): the error is
         positive to the left of the centreline, negative to the right."""
         i = self.nearest(x, y, hint)
-        dx, dy = x - self.xy[i, 0], y - self.xy[i, 1]
-        t, nrm = self.tangent[i], self.normal[i]
-        along = dx * t[0] + dy * t[1]
-        cte = dx * nrm[0] + dy * nrm[1]
-        return i, float((self.s[i] + along) % self.length), float(cte)
+        px, py, tx, ty, nx, ny, s = self._frames[i]
+        dx, dy = x - px, y - py
+        along = dx * tx + dy * ty
+        cte = dx * nx + dy * ny
+        return i, float((s + along) % self.length), float(cte)
 
     def to_json(self) -> dict:
         pts = [[round(float(x), 4), round(float(y), 4)] for x, y in self.xy[::2]]
