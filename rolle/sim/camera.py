@@ -364,23 +364,24 @@ class Renderer:
         rows, probe = self._blur_probe(ground, end)
         a, b = moved(half) @ probe, moved(-half) @ probe
         travel = np.hypot(*(a[:2] / a[2] - b[:2] / b[2]))
-        travel = np.maximum(travel[:9], travel[9:])
-        moving = np.nonzero(travel >= BLUR_STEP_PX)[0]
-        if len(moving) == 0:
+        travel = np.maximum(travel[:9], travel[9:]).tolist()  # plain floats from here
+        moving = [i for i, px in enumerate(travel) if px >= BLUR_STEP_PX]
+        if not moving:
             return
-        if travel.max() <= BOX_BLUR_MAX_PX:
+        longest = max(travel)
+        if longest <= BOX_BLUR_MAX_PX:
             # A few pixels near the bottom: the motion there is mostly down the image, and
             # a vertical box as long as it, band by band, is all the eye (or a model) sees.
             for i in moving:
                 a = int(rows[i - 1]) if i > 0 else ground
                 b = int(rows[i]) + 1 if i < len(rows) - 1 else end
-                k = int(round(travel[i]))
+                k = round(travel[i])
                 if k >= 2:
                     part = out[a:b]
                     cv2.blur(part, (1, k), dst=part, borderType=cv2.BORDER_REPLICATE)
             return
         top = int(rows[max(0, moving[0] - 1)])
-        taps = min(MAX_BLUR_TAPS, int(math.ceil(float(travel.max()) / BLUR_STEP_PX)))
+        taps = min(MAX_BLUR_TAPS, math.ceil(longest / BLUR_STEP_PX))
         band = out[top:end]
         shift = np.array([[1, 0, 0], [0, 1, top], [0, 0, 1.0]])
         unshift = np.array([[1, 0, 0], [0, 1, -top], [0, 0, 1.0]])
@@ -405,11 +406,11 @@ class Renderer:
         band[:] = acc
 
     @functools.lru_cache(maxsize=16)  # noqa: B019 - a few bands per renderer
-    def _blur_probe(self, first: int, end: int) -> tuple[np.ndarray, np.ndarray]:
+    def _blur_probe(self, first: int, end: int) -> tuple[list[float], np.ndarray]:
         """Rows down the band, and points at both ends of each, to measure image motion."""
         rows = np.linspace(first, end - 1, 9)
         side = np.concatenate([np.zeros(9), np.full(9, self.cam.width - 1.0)])
-        return rows, np.stack([side, np.concatenate([rows, rows]), np.ones(18)])
+        return rows.tolist(), np.stack([side, np.concatenate([rows, rows]), np.ones(18)])
 
 
 class MovingShadows:
