@@ -144,3 +144,43 @@ def test_a_map_that_does_not_fit_the_world_is_refused():
     track = small_track()
     with pytest.raises(ValueError, match="not this world's"):
         World(track, 1, image=np.zeros((10, 10, 3), np.uint8))
+
+
+def test_the_coarser_detail_levels_are_kept_beside_the_map(cache, monkeypatch):
+    """The renderer's pyramid is read back in the next process, the same pixels and
+    transforms, without a resize; within a process it is made once per world."""
+    track = small_track()
+    built = world_for(track, 3).pyramid(3, 3, 64)
+    assert len(built) == 3 and len(list(cache.glob("*.npy"))) == 3
+    assert world_for(track, 3).pyramid(3, 3, 64) is built
+    world_mod._CACHE.clear()
+
+    def refuse(*_args, **_kwargs):
+        raise AssertionError("a detail level was resized, not read from the cache")
+
+    monkeypatch.setattr(world_mod, "coarser", refuse)
+    read = world_for(track, 3).pyramid(3, 3, 64)
+    for (a, ma), (b, mb) in zip(read, built, strict=True):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(ma, mb, rtol=0, atol=1e-12)
+        assert not a.flags.writeable
+
+
+def test_a_damaged_detail_level_is_made_again(cache, caplog):
+    track = small_track()
+    want = world_for(track, 4).pyramid(3, 3, 64)
+    level = next(p for p in cache.glob("*-x3-1.npy"))
+    level.write_bytes(level.read_bytes()[:200])  # truncated
+    world_mod._CACHE.clear()
+    with caplog.at_level(logging.WARNING, logger="rolle.sim.worldcache"):
+        got = world_for(track, 4).pyramid(3, 3, 64)
+    assert "unreadable" in caplog.text or "not a" in caplog.text
+    np.testing.assert_array_equal(got[1][0], want[1][0])
+    assert level.stat().st_size > 200  # and stored again
+
+
+def test_a_world_built_outside_the_cache_makes_its_pyramid_in_memory(cache):
+    world = World(small_track(), 5)
+    levels = world.pyramid(3, 3, 64)
+    assert [lv[0].shape[:2] for lv in levels][1] == (world.size[1] // 3, world.size[0] // 3)
+    assert not list(cache.glob("*.npy"))

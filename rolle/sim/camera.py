@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from rolle.config import Config
-from rolle.sim.world import Lighting, World, noise
+from rolle.sim.world import Lighting, World, coarser, noise
 
 FORWARD_M = 0.06  # the camera sits this far ahead of the car's centre, over the front axle
 MIP_FACTOR = 3  # each detail level is a third of the resolution of the one before
@@ -158,9 +158,7 @@ class Renderer:
     def _detail_levels(self) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
         """(first row, end row, map, map_from_world) bands: rows that see the ground from
         afar sample coarser copies of the map, so distant tiles do not sparkle."""
-        maps = [(self.world.image, self.world.map_from_world)]
-        while len(maps) < 3 and min(maps[-1][0].shape[:2]) > 64 * MIP_FACTOR:
-            maps.append(_coarser(*maps[-1]))
+        maps = self.world.pyramid(MIP_FACTOR, 3, 64)
         return self._bands(maps, self.world.res, beyond_last=True)
 
     def _grain_levels(
@@ -175,7 +173,7 @@ class Renderer:
         texture = np.clip(128 * (1 + 0.08 * grain), 0, 255).astype(np.uint8)
         r = GRAIN_M
         m = np.array([[1 / r, 0, -self.world.x0 / r], [0, -1 / r, self.world.y1 / r], [0, 0, 1]])
-        levels = [(texture, m), _coarser(texture, m)]
+        levels = [(texture, m), coarser(texture, m, MIP_FACTOR)]
         tiled = [(np.tile(img, (GRAIN_TILES, GRAIN_TILES)), m) for img, m in levels]
         return self._bands(tiled, r, beyond_last=False)
 
@@ -471,16 +469,6 @@ def inv3(m: np.ndarray) -> np.ndarray:
             [C * k, (b * g - a * h) * k, (a * e - b * d) * k],
         ]
     )
-
-
-def _coarser(img: np.ndarray, map_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The next pyramid level: an area-averaged image MIP_FACTOR times smaller, and its transform."""
-    small = cv2.resize(
-        img, (img.shape[1] // MIP_FACTOR, img.shape[0] // MIP_FACTOR), interpolation=cv2.INTER_AREA
-    )
-    sx, sy = small.shape[1] / img.shape[1], small.shape[0] / img.shape[0]
-    scale = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
-    return small, scale @ map_from_world
 
 
 def _periodic_noise(rng: np.random.Generator, rows: int, width: int, cell: float) -> np.ndarray:

@@ -223,6 +223,9 @@ class World:
             image.setflags(write=False)  # shared between simulators: see world_for
         self.image = image
         self.border_bgr = tuple(float(c) * 0.95 for c in np.asarray(self.look.lawn_bgr) * light)
+        self.cache_name: str | None = None  # the world cache's file for this map (world_for)
+        self._pyramids: dict[tuple[int, int, int], list] = {}
+        self._pyramid_lock = threading.Lock()
 
     @staticmethod
     def geometry(track: Track) -> tuple[float, float, float, tuple[int, int]]:
@@ -245,6 +248,34 @@ class World:
         if shadows:
             image = self._cast_shadows(rng, image)
         return image
+
+    def pyramid(
+        self, factor: int, count: int, min_side: int
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The map and up to count - 1 coarser copies of it, each `factor` times smaller
+        (area-averaged), with their map_from_world transforms; no level's shorter side falls
+        below min_side. Made once per world, and kept in the world cache beside the map."""
+        with self._pyramid_lock:
+            levels = self._pyramids.get((factor, count, min_side))
+            if levels is None:
+                levels = [(self.image, self.map_from_world)]
+                while len(levels) < count and min(levels[-1][0].shape[:2]) > min_side * factor:
+                    levels.append(self._coarser_level(levels[-1], factor, len(levels)))
+                self._pyramids[(factor, count, min_side)] = levels
+            return levels
+
+    def _coarser_level(self, finer, factor: int, level: int) -> tuple[np.ndarray, np.ndarray]:
+        image, m = finer
+        h, w = image.shape[0] // factor, image.shape[1] // factor
+        name = None if self.cache_name is None else f"{self.cache_name[:-4]}-x{factor}-{level}.npy"
+        small = worldcache.load(name, (h, w, 3)) if name else None
+        if small is not None:
+            return small, coarser_transform(m, image.shape, small.shape)
+        small, m = coarser(image, m, factor)
+        small.setflags(write=False)
+        if name:
+            worldcache.store(name, small)
+        return small, m
 
     # -- transforms --
 
@@ -499,14 +530,32 @@ def _ellipse(a: int, b: int, angle_deg: float) -> np.ndarray:
     return np.stack([dv - a, du - a], 1)
 
 
+def coarser(
+    image: np.ndarray, map_from_world: np.ndarray, factor: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """An image `factor` times smaller, area-averaged, and the transform that goes with it."""
+    size = (image.shape[1] // factor, image.shape[0] // factor)
+    small = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return small, coarser_transform(map_from_world, image.shape, small.shape)
+
+
+def coarser_transform(map_from_world: np.ndarray, shape, small_shape) -> np.ndarray:
+    """map_from_world for a resized copy of a map (pixel centres at +0.5 on both)."""
+    sx, sy = small_shape[1] / shape[1], small_shape[0] / shape[0]
+    scale = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    return scale @ map_from_world
+
+
 def _from_disk_or_built(name: str, track: Track, seed: int, **switches: bool) -> World:
     """The World, its map read from the disk cache when an earlier process built it."""
     w, h = World.geometry(track)[3]
     image = worldcache.load(name, (h, w, 3))
     if image is not None:
-        return World(track, seed, image=image, **switches)
-    world = World(track, seed, **switches)
-    worldcache.store(name, world.image)
+        world = World(track, seed, image=image, **switches)
+    else:
+        world = World(track, seed, **switches)
+        worldcache.store(name, world.image)
+    world.cache_name = name
     return world
 
 

@@ -6,7 +6,9 @@ and the code that draws it. The key hashes all of those: the track's points and 
 seed, shadows, randomize, unseen textures, the source of the modules that draw the map
 (rolle/sim/world.py and props.py, so an edit to either never reads an old map), and
 the numpy and OpenCV versions. The map is stored as a plain .npy file and opened
-memory-mapped and read-only: processes that share a world share the pages.
+memory-mapped and read-only: processes that share a world share the pages. The
+renderer's coarser copies of the map (World.pyramid) are kept beside it, under the
+map's name with a suffix.
 
 Where: $ROLLE_WORLD_CACHE if set (a folder; "off" turns the cache off), else
 $XDG_CACHE_HOME/rolle/worlds, else ~/.cache/rolle/worlds. At most MAX_BYTES are
