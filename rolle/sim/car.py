@@ -155,8 +155,23 @@ class Car:
     """The body, the servo and the motor. Poses are referenced at the rear axle."""
 
     def __init__(self, params: CarParams | None = None) -> None:
-        self.p = params or CarParams()
+        self.p = p = params or CarParams()
         self.s = CarState()
+        # What the physics step reads from the parameters, worked out once (the same
+        # expressions as in the step, so the same numbers).
+        m, fzf = p.mass_kg, p.mass_kg * G * p.weight_front
+        fzr = m * G * (1.0 - p.weight_front)
+        self._loads = (fzf, fzr)
+        self._grip = (
+            p.friction * m * G,
+            (p.front_grip * p.friction * fzf) ** 2,
+            (p.friction * fzr) ** 2,
+        )
+        self._stiffness = (p.cornering_stiffness * fzf, p.cornering_stiffness * fzr)
+        self._roll = p.rolling_resistance * G
+        self._servo_rate = math.radians(p.steer_rate_deg_s)
+        self._servo_band = p.servo_deadband * p.max_steer_rad / 2
+        self._play = math.radians(p.backlash_deg) / 2
         self._target = 0.0  # radians at the wheels; a servo with no pulse holds its last position
         self._horn = 0.0  # where the servo is, in radians at the wheels
         self.lat_accel = 0.0  # m/s^2, the body's lateral acceleration in the last step
@@ -198,11 +213,11 @@ class Car:
         p, s = self.p, self.s
         if steering is not None:
             target = -steering * p.max_steer_rad  # +1 steers right: clockwise
-            if abs(target - self._target) > p.servo_deadband * p.max_steer_rad / 2:
+            if abs(target - self._target) > self._servo_band:
                 self._target = target  # a change inside the dead band does not reach the motor
-        max_delta = math.radians(p.steer_rate_deg_s) * dt
+        max_delta = self._servo_rate * dt
         self._horn += max(-max_delta, min(max_delta, self._target - self._horn))
-        play = math.radians(p.backlash_deg) / 2
+        play = self._play
         # The wheels stay put until the horn has taken up the play on either side.
         s.steer = min(max(s.steer, self._horn - play), self._horn + play)
 
@@ -216,7 +231,7 @@ class Car:
         if p.dynamic:
             # A DC motor's speed follows its voltage; rolling resistance takes a little off,
             # so the no-load speed is set to make `top` the steady speed on flat ground.
-            top += p.rolling_resistance * G * p.speed_lag_s
+            top += self._roll * p.speed_lag_s
         return e * top, p.speed_lag_s
 
     def _kinematic(self, dt: float, target: float, lag: float) -> float:
@@ -244,22 +259,24 @@ class Car:
         m, iz, lf, lr = p.mass_kg, p.yaw_inertia_kg_m2, p.lf, p.lr
         u, v, r, d = s.speed, s.lateral, s.yaw_rate, s.steer
         cd, sd = math.cos(d), math.sin(d)
-        fzf, fzr = m * G * p.weight_front, m * G * (1.0 - p.weight_front)
+        fzf, fzr = self._loads
+        grip, grip_f2, grip_r2 = self._grip  # the friction limit; squared, each axle's
 
         # Drive force (all four wheels, shared by load), limited by grip.
         fx = m * (target - u) / lag
-        fx = max(-p.friction * m * G, min(p.friction * m * G, fx))
+        fx = max(-grip, min(grip, fx))
         fxf, fxr = fx * p.weight_front, fx * (1.0 - p.weight_front)
-        cap_f = math.sqrt(max(0.0, (p.front_grip * p.friction * fzf) ** 2 - fxf * fxf))
-        cap_r = math.sqrt(max(0.0, (p.friction * fzr) ** 2 - fxr * fxr))
+        cap_f = math.sqrt(max(0.0, grip_f2 - fxf * fxf))
+        cap_r = math.sqrt(max(0.0, grip_r2 - fxr * fxr))
 
         # Tyre lateral forces: linear in slip, saturating at what the friction circle leaves.
         vf = v + lf * r
         long_f = u * cd + vf * sd
         lat_f = -u * sd + vf * cd
-        kf = p.cornering_stiffness * fzf / max(abs(long_f), V_EPS)
+        stiff_f, stiff_r = self._stiffness
+        kf = stiff_f / max(abs(long_f), V_EPS)
         fyf = -kf * lat_f
-        kr = p.cornering_stiffness * fzr / max(abs(u), V_EPS)
+        kr = stiff_r / max(abs(u), V_EPS)
         fyr = -kr * (v - lr * r)
         # d(force)/d(v, r): zero once an axle slides.
         if abs(fyf) >= cap_f:
@@ -288,7 +305,7 @@ class Car:
         # Along the body: drive, the front tyres' drag when steered, rolling resistance,
         # and the turn of the body under its velocity, with the new lateral velocity and
         # yaw rate (symplectic: a spinning car does not gain energy).
-        roll = p.rolling_resistance * G * max(-1.0, min(1.0, u / V_EPS))
+        roll = self._roll * max(-1.0, min(1.0, u / V_EPS))
         u1 = u + h * ((fxr + fxf * cd - fyf * sd) / m - roll + v1 * r1)
         if (u * u1 < 0 or abs(u1) < 1e-3) and target * u1 <= 0 and abs(r1) < 1.0:
             u1 = 0.0  # resistance and braking stop the car, they do not reverse it

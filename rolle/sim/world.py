@@ -598,6 +598,8 @@ class Lighting:
         self.periods = rng.uniform(4.0, 40.0, size=3)
         self.amps = rng.uniform(0.02, 0.08, size=3)
         self.phases = rng.uniform(0, 2 * math.pi, size=3)
+        # Plain floats: gain() runs every frame, and numpy costs more than the sums for three.
+        self._waves = list(zip(self.amps.tolist(), self.periods.tolist(), self.phases.tolist()))
 
     def gain(self, t: float) -> float:
-        return float(1 + np.sum(self.amps * np.sin(2 * math.pi * t / self.periods + self.phases)))
+        return 1.0 + sum(a * math.sin(2 * math.pi * t / p + f) for a, p, f in self._waves)
