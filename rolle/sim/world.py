@@ -599,7 +599,9 @@ class Lighting:
         self.amps = rng.uniform(0.02, 0.08, size=3)
         self.phases = rng.uniform(0, 2 * math.pi, size=3)
         # Plain floats: gain() runs every frame, and numpy costs more than the sums for three.
-        self._waves = list(zip(self.amps.tolist(), self.periods.tolist(), self.phases.tolist()))
+        self._waves = list(
+            zip(self.amps.tolist(), self.periods.tolist(), self.phases.tolist(), strict=True)
+        )
 
     def gain(self, t: float) -> float:
         return 1.0 + sum(a * math.sin(2 * math.pi * t / p + f) for a, p, f in self._waves)
