@@ -9,7 +9,8 @@
 3. `rolle eval` speed in simulated seconds per wall and per CPU second: the expert,
    and a model in the loop with every realism feature on and with all of them off
    (target >= 12x real time on one core), the first eval of a world (which builds it)
-   and the next (which reads it from the world cache, in a temporary folder here);
+   and the next (which reads it from the world cache, in a temporary folder here),
+   each the median of --repeats runs with their range;
    an untrained PilotNet is exported when no model is given and torch is installed
 4. with --suite: the robustness suite's wall time on the available cores
 """
@@ -122,23 +123,32 @@ def bench_frame_costs(track, model: str | None, n: int) -> None:
         )
 
 
-def bench_eval(track, seconds: float, model: str | None, realism: bool, cached: bool) -> None:
-    """One eval as a new process would run it: the world built (`cached` False: the
-    world cache emptied first) or read from the world cache."""
+def bench_eval(
+    track, seconds: float, model: str | None, realism: bool, cached: bool, repeats: int
+) -> None:
+    """Evals as a new process would run them: the world built (`cached` False: the world
+    cache emptied first) or read from the world cache. The median of `repeats` runs, and
+    their range: the machine is shared and noisy."""
     cfg = Config() if realism else Config().replace(sim=OFF | {"latency": False})
-    world_mod._CACHE.clear()
-    if not cached:
-        shutil.rmtree(worldcache.cache_dir(), ignore_errors=True)
-    t0, c0 = time.perf_counter(), time.process_time()
-    result = evaluate(cfg, track, seconds, seed=0, model=model)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    walls, cpus = [], []
+    for _ in range(repeats):
+        world_mod._CACHE.clear()
+        if not cached:
+            shutil.rmtree(worldcache.cache_dir(), ignore_errors=True)
+        t0, c0 = time.perf_counter(), time.process_time()
+        result = evaluate(cfg, track, seconds, seed=0, model=model)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    wall, cpu = statistics.median(walls), statistics.median(cpus)
     who = "expert" if model is None else f"model {Path(model).name}"
     how = "every realism feature on" if realism else "realism off"
     start = "world from the cache" if cached else "world build"
+    spread = f"{seconds / max(walls):.1f}-{seconds / min(walls):.1f}x" if repeats > 1 else ""
     print(
         f"eval {who}, {how}: {seconds:g} simulated s in {wall:.2f} s wall ({cpu:.2f} s CPU, "
         f"{start} included) = {seconds / wall:.1f}x real time ({seconds / cpu:.1f}x per "
-        f"CPU second); autonomy {result.autonomy}, {result.interventions} interventions"
+        f"CPU second); median of {repeats}{', range ' + spread if spread else ''}; "
+        f"autonomy {result.autonomy}, {result.interventions} interventions"
     )
 
 
@@ -175,6 +185,7 @@ def main() -> None:
     ap.add_argument("--track", default="paper", help="track for the frame costs and evals")
     ap.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per eval")
     ap.add_argument("--frames", type=int, default=500, help="calls per per-frame measurement")
+    ap.add_argument("--repeats", type=int, default=5, help="runs of each eval (the median)")
     ap.add_argument("--suite", action="store_true", help="also time the robustness suite")
     ap.add_argument("--suite-seconds", type=float, default=60.0, help="seconds per suite cell")
     args = ap.parse_args()
@@ -191,11 +202,12 @@ def main() -> None:
         model = args.model or untrained_model(Path(tmp))
         print("per frame (median CPU time):")
         bench_frame_costs(track, model, args.frames)
-        bench_eval(track, args.seconds * 5, None, realism=True, cached=False)
+        n = max(1, args.repeats)
+        bench_eval(track, args.seconds * 5, None, realism=True, cached=False, repeats=n)
         if model:
-            bench_eval(track, args.seconds, model, realism=True, cached=False)
-            bench_eval(track, args.seconds, model, realism=True, cached=True)
-            bench_eval(track, args.seconds, model, realism=False, cached=True)
+            bench_eval(track, args.seconds, model, realism=True, cached=False, repeats=n)
+            bench_eval(track, args.seconds, model, realism=True, cached=True, repeats=n)
+            bench_eval(track, args.seconds, model, realism=False, cached=True, repeats=n)
         if args.suite:
             bench_suite(model, args.suite_seconds)
     shutil.rmtree(caches, ignore_errors=True)

@@ -115,3 +115,24 @@ def test_reexport_refuses_a_model_rolle_did_not_write(tmp_path):
     with pytest.raises(ValueError, match="not a PilotNet"):
         export.reexport(other, tmp_path / "out.onnx")
     assert not (tmp_path / "out.onnx").exists()
+
+
+def test_reexport_script_writes_a_model_and_refuses_bad_input_in_one_line(
+    exported, tmp_path, capsys
+):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "models" / "reexport.py"
+    spec = importlib.util.spec_from_file_location("reexport_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    _, model_path, _ = exported
+    out = tmp_path / "again.onnx"
+    assert script.main([str(model_path), str(out)]) == 0 and out.is_file()
+    assert script.main([str(tmp_path / "missing.onnx"), str(out)]) == 2
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    assert script.main([str(tmp_path / "junk.onnx"), str(tmp_path / "x.onnx")]) == 2
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert len(errors) == 2 and all(line.startswith("error: ") for line in errors)
+    assert not (tmp_path / "x.onnx").exists()
