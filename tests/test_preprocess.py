@@ -35,38 +35,3 @@ def test_mounting_rotation_is_applied_once_at_capture():
     assert np.array_equal(frame.image, cv2.rotate(raw, cv2.ROTATE_180))
     assert np.array_equal(rotate(rotate(raw, 180), 180), raw)
     assert frame.index == 0 and frame.t > 0
-
-
-@pytest.mark.parametrize(
-    "shape",
-    [(192, 320), (240, 320), (384, 640), (300, 401), (198, 300), (132, 400), (66, 320), (50, 150)],
-)
-def test_resize_gives_the_bytes_of_opencvs_uint8_area_resize(shape):
-    """The float32 fast path rounds to exactly what cv2.resize(uint8, INTER_AREA) gives, for
-    fractional ratios, a whole ratio one way, whole ratios both ways and enlarging."""
-    rng = np.random.default_rng(sum(shape))
-    noise = rng.integers(0, 256, (*shape, 3), dtype=np.uint8)
-    smooth = cv2.GaussianBlur(noise, (0, 0), 3)  # many near-ties between neighbours
-    flat = np.full((*shape, 3), (17, 128, 255), np.uint8)
-    for img in (noise, smooth, flat):
-        want = cv2.resize(img, (200, 66), interpolation=cv2.INTER_AREA)
-        want = cv2.cvtColor(want, cv2.COLOR_BGR2YUV).transpose(2, 0, 1).astype(np.float32)
-        np.testing.assert_array_equal(preprocess(img, PreprocessConfig(crop_top=0.0)), want)
-
-
-def test_resize_of_a_rendered_frame_is_byte_exact():
-    from rolle.config import Config
-    from rolle.hardware import started_actuators
-    from rolle.sim.simulator import Simulator
-
-    cfg = Config()
-    bus, _, throttle = started_actuators(cfg)
-    sim = Simulator(cfg, bus, "oval", realtime=False)
-    throttle.set(0.4)
-    for _ in range(5):
-        sim.step(0.3)
-        frame = sim.expose()
-        crop = frame[48:]
-        want = cv2.resize(crop, (200, 66), interpolation=cv2.INTER_AREA)
-        want = cv2.cvtColor(want, cv2.COLOR_BGR2YUV).transpose(2, 0, 1).astype(np.float32)
-        np.testing.assert_array_equal(preprocess(frame), want)

@@ -30,23 +30,9 @@ def preprocess(image_bgr: np.ndarray, cfg: PreprocessConfig = DEFAULT) -> np.nda
         raise ValueError(f"expected an H x W x 3 BGR image, got shape {image_bgr.shape}")
     top, bottom = crop_rows(image_bgr.shape[0], cfg.crop_top, cfg.crop_bottom)
     cropped = image_bgr[top:bottom]
-    small = _area_resize(cropped)
+    small = cv2.resize(cropped, (MODEL_W, MODEL_H), interpolation=cv2.INTER_AREA)
     yuv = cv2.cvtColor(small, cv2.COLOR_BGR2YUV)  # OpenCV frames are BGR: convert from BGR, not RGB
     return np.ascontiguousarray(yuv.transpose(2, 0, 1), dtype=np.float32)
-
-
-def _area_resize(image: np.ndarray) -> np.ndarray:
-    """OpenCV's area resize to 200x66, uint8 out. Shrinking by a fraction (320x192 -> 200x66,
-    the default camera's crop), OpenCV computes the uint8 resize in float32 and rounds; on
-    a float32 copy the same arithmetic runs about a third faster, and rounding it gives the
-    same bytes (tests/test_preprocess.py). Other sizes (enlarging, or whole ratios both
-    ways, which have exact integer paths of their own) take the uint8 resize itself."""
-    h, w = image.shape[:2]
-    whole = h % MODEL_H == 0 and w % MODEL_W == 0
-    if image.dtype != np.uint8 or h <= MODEL_H or w <= MODEL_W or whole:
-        return cv2.resize(image, (MODEL_W, MODEL_H), interpolation=cv2.INTER_AREA)
-    small = cv2.resize(image.astype(np.float32), (MODEL_W, MODEL_H), interpolation=cv2.INTER_AREA)
-    return cv2.convertScaleAbs(small)  # rounds half to even and saturates, as OpenCV's uint8
 
 
 def preprocess_batch(images, cfg: PreprocessConfig = DEFAULT) -> np.ndarray:
