@@ -78,6 +78,25 @@ def test_low_light_means_long_exposures_high_gain_and_more_noise():
     assert dusk > 1.5 * day
 
 
+def test_noise_is_new_each_frame_with_the_configured_strength():
+    """The noise of a still scene differs from frame to frame (a window of the bank at a
+    new offset, its sign drawn too) and its standard deviation is the configured one."""
+    from rolle.sim.sensor import READ_NOISE, SHOT_NOISE
+
+    sim = moving_sim(auto_exposure=False, white_balance=False, lens_distortion=False)
+    scene = sim.render()
+    noises = [sim.sensor.develop(scene, None).astype(np.float32) - scene for _ in range(12)]
+    level, gain = float(np.mean(scene)), sim.sensor.gain
+    sigma = np.sqrt(SHOT_NOISE * level * gain + (READ_NOISE * gain) ** 2)
+    want = np.sqrt(sigma**2 + 1 / 12)  # and the rounding to 8 bits
+    inside = (scene > 20) & (scene < 235)  # away from black and white, where it is clipped
+    for n in noises:
+        assert float(np.std(n[inside])) == pytest.approx(want, rel=0.2)
+    for a, b in zip(noises, noises[1:], strict=False):
+        a, b = a - a.mean(), b - b.mean()
+        assert abs(float((a * b).mean() / (a.std() * b.std()))) < 0.2  # not the same pattern
+
+
 def test_noise_switches_off():
     sim = moving_sim(noise=False, auto_exposure=False, white_balance=False)
     assert np.array_equal(sim.expose(), sim.expose())

@@ -35,6 +35,11 @@ AWB_STRENGTH = 0.5  # how much of the red/blue imbalance the AWB takes for the l
 SHOT_NOISE = 0.02  # variance per level per unit of gain, in 8-bit levels
 READ_NOISE = 0.6  # standard deviation per unit of gain, in 8-bit levels
 NOISE_BANK_SIGMA = 16.0
+# The noise bank is the band plus this many pixels each way: a frame's noise is a window of
+# it at a random offset, its sign flipped at random. A bank twice the frame's size each
+# way, as before, was 780 KB that the renderer and the model then pushed out of the CPU's
+# caches every frame: a 60 s eval ran 3-6% slower for it (bench/sim.py).
+NOISE_BANK_MARGIN = 64
 
 
 @lru_cache(maxsize=8)
@@ -185,14 +190,22 @@ class Sensor:
         """Photon and read noise at this frame's gain, from a bank of pre-drawn noise (the
         ISP's demosaic and scaling leave it a little correlated)."""
         h, w = band.shape[:2]
-        if self._bank is None or self._bank.shape[0] < 2 * h or self._bank.shape[1] < 2 * w:
-            n = self.rng.normal(0, NOISE_BANK_SIGMA, (2 * h + 8, 2 * w + 8, 3)).astype(np.float32)
+        bank = self._bank
+        if (
+            bank is None
+            or bank.shape[0] < h + NOISE_BANK_MARGIN
+            or bank.shape[1] < w + NOISE_BANK_MARGIN
+        ):
+            rows = max(h, 0 if bank is None else bank.shape[0] - NOISE_BANK_MARGIN)
+            cols = max(w, 0 if bank is None else bank.shape[1] - NOISE_BANK_MARGIN)
+            shape = (rows + NOISE_BANK_MARGIN, cols + NOISE_BANK_MARGIN, 3)
+            n = self.rng.normal(0, NOISE_BANK_SIGMA, shape).astype(np.float32)
             n = cv2.GaussianBlur(n, (3, 3), 0.6)
             n *= NOISE_BANK_SIGMA / max(1e-6, float(n.std()))
-            self._bank = np.clip(n + 128, 0, 255).astype(np.uint8)
+            self._bank = bank = np.clip(n + 128, 0, 255).astype(np.uint8)
         g = self.gain
         sigma = math.sqrt(SHOT_NOISE * level * g + (READ_NOISE * g) ** 2)
-        oy = int(self.rng.integers(0, self._bank.shape[0] - h))
-        ox = int(self.rng.integers(0, self._bank.shape[1] - w))
-        k = sigma / NOISE_BANK_SIGMA
-        cv2.addWeighted(band, 1.0, self._bank[oy : oy + h, ox : ox + w], k, -128.0 * k, dst=band)
+        oy, ox, flip = self.rng.integers(0, (bank.shape[0] - h + 1, bank.shape[1] - w + 1, 2))
+        k = sigma / NOISE_BANK_SIGMA * (-1.0 if flip else 1.0)
+        window = bank[int(oy) : int(oy) + h, int(ox) : int(ox) + w]
+        cv2.addWeighted(band, 1.0, window, k, -128.0 * k, dst=band)
