@@ -273,7 +273,10 @@ async def test_scoring_with_a_model_draws_its_curve_and_agrees_with_rolle_score(
         assert await colour_pixels(page, (232, 121, 249)) == 0
         await page.locator(".rv-model").select_option("quarter.onnx")
         await page.get_by_role("button", name="Score the model against this run").click()
-        await expect(page.locator(".rv-mse")).to_be_visible(timeout=20_000)
+        # The job's thread runs at nice 19 (rolle/jobs.py: a person driving keeps the CPU),
+        # so against other busy processes it gets a sliver of a core: a second on a quiet
+        # machine, about 40 s beside two CPU hogs. The flow is what is tested, not the speed.
+        await expect(page.locator(".rv-mse")).to_be_visible(timeout=120_000)
         assert await colour_pixels(page, (232, 121, 249)) > 200  # the second curve
         await expect(page.locator("#rv-scored")).to_have_text("+0.250")
         page_mse = float(await page.locator(".rv-mse").inner_text())
