@@ -117,12 +117,16 @@ def export_onnx(
 def read_weights(path: str | os.PathLike) -> dict[str, torch.Tensor] | None:
     """A PilotNet state dict from an ONNX file `rolle train` wrote (the exporter keeps the
     parameters' names), or None for any other model or an unreadable file."""
-    want = PilotNet().state_dict()
     try:
-        graph = onnx.load(str(path)).graph
+        proto = onnx.load(str(path))
     except Exception:  # noqa: BLE001 - any unreadable file simply has no weights to reuse
         return None
-    found = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    return _weights(proto)
+
+
+def _weights(proto: onnx.ModelProto) -> dict[str, torch.Tensor] | None:
+    want = PilotNet().state_dict()
+    found = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
     if set(want) - set(found) or any(found[k].shape != tuple(v.shape) for k, v in want.items()):
         return None
     return {k: torch.from_numpy(found[k].copy()) for k in want}
@@ -133,11 +137,15 @@ def reexport(src: str | os.PathLike, dst: str | os.PathLike) -> float:
     current graph form (an older RollE's model then runs as fast as a new one). Returns
     the largest difference from the old file's outputs; ValueError if `src` is not a
     model `rolle train` wrote."""
-    weights = read_weights(src)
+    data = Path(src).read_bytes()
+    try:
+        proto = onnx.load_from_string(data)
+    except Exception:  # noqa: BLE001 - whatever the file is, it is not a model rolle wrote
+        proto = None
+    weights = None if proto is None else _weights(proto)
     if weights is None:
         raise ValueError(f"{src} is not a PilotNet that rolle train wrote")
     model = PilotNet()
     model.load_state_dict(weights)
-    metadata = {p.key: p.value for p in onnx.load(str(src)).metadata_props}
-    export_onnx(model, dst, metadata)
-    return max_difference(model, Path(src).read_bytes())
+    export_onnx(model, dst, {p.key: p.value for p in proto.metadata_props})
+    return max_difference(model, data)
