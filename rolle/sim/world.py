@@ -595,13 +595,11 @@ class Lighting:
 
     def __init__(self, seed: int = 0) -> None:
         rng = np.random.default_rng([seed, 0x6C696768])  # "ligh"
-        self.periods = rng.uniform(4.0, 40.0, size=3)
-        self.amps = rng.uniform(0.02, 0.08, size=3)
-        self.phases = rng.uniform(0, 2 * math.pi, size=3)
+        periods = rng.uniform(4.0, 40.0, size=3).tolist()
+        amps = rng.uniform(0.02, 0.08, size=3).tolist()
+        phases = rng.uniform(0, 2 * math.pi, size=3).tolist()
         # Plain floats: gain() runs every frame, and numpy costs more than the sums for three.
-        self._waves = list(
-            zip(self.amps.tolist(), self.periods.tolist(), self.phases.tolist(), strict=True)
-        )
+        self._waves = list(zip(amps, periods, phases, strict=True))
 
     def gain(self, t: float) -> float:
         return 1.0 + sum(a * math.sin(2 * math.pi * t / p + f) for a, p, f in self._waves)
