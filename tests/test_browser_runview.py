@@ -64,7 +64,9 @@ async def run_view(start_daemon, browser, make_run=None, models=()):
                 " && document.getElementById('runview').dataset.details === '1'",
                 timeout=10_000,
             )
-            await eventually(lambda: shown(page), what="the first frame drawn")
+            # The page may draw a neighbour that arrived first while frame 0 is on its way
+            # (it shows the nearest cached frame rather than nothing): wait for the exact one.
+            await eventually(lambda: _frame_is(page, 0), what="the first frame drawn")
             yield d, page
             assert log.unexpected() == [], "console errors on the page"
         finally:
