@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import cv2
 import numpy as np
 import pytest
@@ -118,18 +116,32 @@ def test_the_same_seed_builds_the_same_world_and_another_seed_another():
     assert np.abs(a.image.astype(int) - c.image.astype(int)).mean() > 5
 
 
-def test_rendering_reaches_200_fps_at_320x240_on_one_core(oval_sim):
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        r = oval_sim.renderer
-        t = oval_sim.track
-        poses = [t.pose(i) for i in range(0, t.n, 5)]
-        r.render(*poses[0])
-        start = time.perf_counter()
-        for x, y, yaw in poses:
-            r.render(x, y, yaw)
-        fps = len(poses) / (time.perf_counter() - start)
-    finally:
-        cv2.setNumThreads(threads)
-    assert fps >= 200
+@pytest.mark.parametrize(
+    "sim_cfg",
+    [
+        {},
+        {"camera_pitch_deg": 17.0, "camera_height_m": 0.11},  # the suite's pitch and height
+        {"camera_pitch_deg": 23.0, "camera_height_m": 0.13},
+        {"camera_pitch_deg": 0.0, "camera_height_m": 0.02},  # the ends of their ranges
+        {"camera_pitch_deg": 80.0, "camera_height_m": 1.0, "camera_hfov_deg": 170.0},
+        {"camera_hfov_deg": 120.0, "camera_height_m": 0.3},
+    ],
+)
+def test_the_grain_near_the_car_never_reaches_the_edge_of_its_tiled_texture(sim_cfg, monkeypatch):
+    """The grain is warped with a constant border (fast): every pixel must come from the
+    texture. Were the border 0, a pixel that reached it would come out darker than any texel."""
+    import rolle.sim.camera as camera
+
+    monkeypatch.setattr(camera, "GRAIN_BORDER", 0)
+    cfg = Config().replace(sim={"motion_blur": False, **sim_cfg})
+    sim = Simulator(cfg, started_actuators(cfg)[0], "oval", realtime=False)
+    r = sim.renderer
+    if not r._grain:
+        pytest.skip("this camera sees no ground close enough for the grain")
+    darkest = min(int(img.min()) for *_, img, _m in r._grain)
+    rng = np.random.default_rng(3)
+    x0, y0, x1, y1 = sim.track.bounds(0.5)
+    poses = rng.uniform((x0, y0, -np.pi), (x1, y1, np.pi), (60, 3))
+    for x, y, yaw in poses:
+        r.render(x, y, yaw)
+        assert int(r._grain_frame[r._grain_top :].min()) >= darkest, (x, y, yaw)

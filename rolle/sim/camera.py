@@ -23,6 +23,9 @@ MIP_FACTOR = 3  # each detail level is a third of the resolution of the one befo
 GRAIN_M = 0.001  # the fine grain texture's texel
 GRAIN_TEXELS = 480  # its side: it tiles every 0.48 m, and divides by MIP_FACTOR
 GRAIN_TILES = 5  # copies of it per side in memory: warps with a constant border are fast
+# The footprint never leaves the tiled grain (a test checks): were it to, the grain there
+# is 128, no change. A constant border, not a reflected one: its warp is 1.8x as fast.
+GRAIN_BORDER = 128
 ROLLING_BANDS = 6  # a rolling shutter is drawn as this many bands of rows, each with its pose
 BLUR_STEP_PX = 2.0  # motion blur: one sample of the exposure per this much image motion
 MAX_BLUR_TAPS = 7
@@ -226,8 +229,9 @@ class Renderer:
         sky *= np.asarray(self.world.look.light_bgr, np.float32)
         return np.clip(sky, 0, 255).astype(np.uint8)
 
-    def _warp(self, bands, world_from_image, out, first: int, end: int, border: int) -> None:
-        """Fill rows first..end of `out` from each band's image through the homography."""
+    def _warp(self, bands, world_from_image, out, first: int, end: int, border=None) -> None:
+        """Fill rows first..end of `out` from each band's image through the homography;
+        outside an image, `border` (default: the world's border colour)."""
         for top, bottom, img, map_from_world in bands:
             top, bottom = max(top, first), min(bottom, end)
             if top >= bottom:
@@ -239,8 +243,8 @@ class Renderer:
                 (self.cam.width, bottom - top),
                 dst=out[top:bottom],
                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                borderMode=border,
-                borderValue=self.world.border_bgr,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=self.world.border_bgr if border is None else border,
             )
 
     def _warp_grain(self, world_from_image, out, first: int, end: int) -> None:
@@ -257,7 +261,7 @@ class Renderer:
             dv = (math.floor(c[1] / c[2] / period) - middle) * period
             shifted = np.array([[1, 0, -du], [0, 1, -dv], [0, 0, 1.0]]) @ map_from_world
             band = [(top, bottom, img, shifted)]
-            self._warp(band, world_from_image, out, top, bottom, cv2.BORDER_REFLECT)
+            self._warp(band, world_from_image, out, top, bottom, GRAIN_BORDER)
 
     def render(
         self,
@@ -292,7 +296,7 @@ class Renderer:
         shade[first:end] = self._vignette[first:end]
         for a, b, pose in self._segments(x, y, yaw, first, end, motion, readout_s):
             world_from_image = cam.world_from_image(*pose)
-            self._warp(self._levels, world_from_image, frame, a, b, cv2.BORDER_CONSTANT)
+            self._warp(self._levels, world_from_image, frame, a, b)
             # One multiply applies the vignette and, near the car, the grain.
             grain_first = max(a, self._grain_top)
             if grain_first < b:
