@@ -24,6 +24,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
@@ -32,6 +33,7 @@ from rolle import config as config_mod
 from rolle import configfile, hardware
 from rolle.config import Config, ThrottleConfig
 from rolle.errors import UserError
+from rolle.hw.actuators import Outputs
 from rolle.hw.bus import Bus
 from rolle.hw.fakebus import FakeBus, pulse_us
 from rolle.hw.pca9685 import PCA9685
@@ -123,6 +125,16 @@ def confirm(console: Console, question: str) -> bool:
 # -- the car, as raw pulses --
 
 
+class RawChannel:
+    """One of the rig's channels as `Outputs` sees it: `neutral()` writes its safe pulse."""
+
+    def __init__(self, write: Callable[[float], None], safe_us: Callable[[], float]) -> None:
+        self.write, self.safe_us = write, safe_us
+
+    def neutral(self) -> None:
+        self.write(self.safe_us())
+
+
 class Rig:
     """Writes raw pulse widths to the two channels and prints each one."""
 
@@ -132,6 +144,12 @@ class Rig:
         self.neutral_us = cfg.throttle.neutral_us  # the neutral the ESC is armed at
         self.center_us = cfg.steering.center_us
         self.throttle_us = self.neutral_us
+        # Neutral is the one the ESC was armed at, and the centre the one found so far.
+        self.outputs = Outputs(
+            pwm,
+            steering=RawChannel(self.steer, lambda: self.center_us),
+            throttle=RawChannel(self.throttle, lambda: self.neutral_us),
+        )
 
     def steer(self, us: float) -> None:
         self.pwm.set_pulse_us(self.steer_ch, us)
@@ -147,24 +165,17 @@ class Rig:
         self.throttle(self.neutral_us)
 
     def safe_stop(self) -> bool:
-        """Neutral throttle, then straight wheels; three tries each. False if neutral failed."""
-        ok = False
-        for attempt in (1, 2, 3):
-            try:
-                self.neutral()
-                ok = True
-                break
-            except OSError as exc:
-                self.console.say(f"  could not write neutral throttle (try {attempt}): {exc}")
-        if not ok:
+        """Neutral throttle, then straight wheels, tried SAFE_ATTEMPTS times. False if it failed."""
+
+        def failed(attempt: int, exc: OSError) -> None:
+            self.console.say(f"  could not write neutral (try {attempt}): {exc}")
+
+        try:
+            self.outputs.write_neutral(on_error=failed)
+        except OSError:
             self.console.say("  NEUTRAL FAILED: switch the ESC off now")
-        for _attempt in (1, 2):
-            try:
-                self.steer(self.center_us)
-                break
-            except OSError:
-                continue
-        return ok
+            return False
+        return True
 
 
 def neutral_window(t: ThrottleConfig) -> tuple[float, float]:
@@ -260,8 +271,7 @@ class Session:
     def arm(self) -> None:
         t = self.cfg.throttle
         self.rig.pwm.init()
-        self.rig.neutral()  # before anything else: the ESC must see neutral first
-        self.rig.steer(self.cfg.steering.center_us)
+        self.rig.outputs.write_neutral(1)  # before anything else: the ESC must see neutral first
         self.console.say(
             f"Arming the ESC: neutral {t.neutral_us:.0f} us for {t.arm_seconds:g} s. If it beeps an "
             "error, switch it off and on again now: neutral stays on."

@@ -1,24 +1,30 @@
 """The one place that builds the hardware: bus, PCA9685, actuators and camera.
 
 The config names real or simulated hardware, explicitly, never by fallback. The
-daemon, `rolle doctor`, `rolle calibrate`, the simulator's own tools and bench all
-build through these functions, so a bus is opened, probed and reported the same
-way everywhere.
+daemon, `rolle doctor`, `rolle calibrate`, `rolle neutral`, the simulator's own tools
+and bench all build through these functions, so a bus is opened, probed and reported
+the same way everywhere.
+
+The camera sources (OpenCV, numpy) are imported only when a camera is opened:
+`rolle neutral`, which systemd runs after the daemon died, must start fast and must
+not depend on them.
 """
 
 from __future__ import annotations
 
 import errno
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rolle.config import Config
 from rolle.errors import UserError
-from rolle.hw.actuators import Steering, Throttle
+from rolle.hw.actuators import Outputs, Steering, Throttle
 from rolle.hw.bus import Bus, open_smbus
-from rolle.hw.camera import CameraSource, OpenCVCamera, PatternCamera, PiCamera
 from rolle.hw.fakebus import FakeBus
 from rolle.hw.pca9685 import PCA9685
+
+if TYPE_CHECKING:
+    from rolle.hw.camera import CameraSource
 
 
 class HardwareError(UserError):
@@ -74,18 +80,19 @@ def actuators(cfg: Config, pwm: PCA9685) -> tuple[Steering, Throttle]:
 
 
 def started_actuators(cfg: Config, bus: Bus | None = None) -> tuple[Bus, Steering, Throttle]:
-    """A chip woken and set to neutral with the actuators on it: the simulator's tools use this."""
+    """A chip started and set to neutral with the actuators on it: the simulator's tools use this."""
     bus = bus if bus is not None else open_bus(cfg)
     pwm = pca9685(cfg, bus)
     pwm.init()
     steering, throttle = actuators(cfg, pwm)
-    steering.center()
-    throttle.neutral()
+    Outputs(pwm, steering, throttle).write_neutral(1)
     return bus, steering, throttle
 
 
 def open_camera(cfg: Config, bus: Bus | None = None, track: str | None = None):
     """The camera source the config names, and the simulator behind it (or None)."""
+    from rolle.hw import camera as cameras
+
     c = cfg.camera
     if c.source == "sim":
         from rolle.sim.simulator import Simulator
@@ -93,14 +100,14 @@ def open_camera(cfg: Config, bus: Bus | None = None, track: str | None = None):
         sim = Simulator(cfg, bus if bus is not None else open_bus(cfg), track)
         return sim.camera, sim
     if c.source == "pattern":
-        return PatternCamera(c.width, c.height, c.fps), None
+        return cameras.PatternCamera(c.width, c.height, c.fps), None
     if c.source == "replay":
         from rolle.pipeline.replay import ReplayCamera
 
         return ReplayCamera(c.device), None
     if c.source == "opencv":
-        return OpenCVCamera(c.device, c.width, c.height, c.fps), None
-    return PiCamera(c.width, c.height, c.fps, c.exposure_us, c.awb_mode), None
+        return cameras.OpenCVCamera(c.device, c.width, c.height, c.fps), None
+    return cameras.PiCamera(c.width, c.height, c.fps, c.exposure_us, c.awb_mode), None
 
 
 def build(

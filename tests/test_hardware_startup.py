@@ -359,12 +359,13 @@ BOOTSTRAP = textwrap.dedent(
     """
     import atexit, sys
     import rolle.hardware
+    import rolle.hw.camera
     from rolle.hw.fakebus import FakeBus, pulse_us
     from rolle.hw.camera import PatternCamera
 
     bus = FakeBus()
     rolle.hardware.open_smbus = lambda n: bus
-    rolle.hardware.PiCamera = lambda *a, **k: PatternCamera(320, 240, 32.0)
+    rolle.hw.camera.PiCamera = lambda *a, **k: PatternCamera(320, 240, 32.0)
     atexit.register(lambda: print("AT EXIT neutral", abs(pulse_us(bus, 8) - 1500) < 5, flush=True))
     import rolle.car.api
     drive = rolle.car.api.Car._drive

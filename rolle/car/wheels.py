@@ -10,9 +10,8 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
-from rolle.hw.actuators import Steering, Throttle
-from rolle.hw.pca9685 import PCA9685
-from rolle.hw.pca9685 import SLEEP as SLEEP_BIT
+from rolle.hw.actuators import SAFE_ATTEMPTS, Outputs, Steering, Throttle
+from rolle.hw.pca9685 import PCA9685, needs_init
 
 log = logging.getLogger("rolle.car")
 
@@ -27,6 +26,7 @@ class Wheels:
         on_recovered: Callable[[], None],
     ) -> None:
         self.pwm, self.steering, self.throttle = pwm, steering, throttle
+        self.outputs = Outputs(pwm, steering, throttle)
         self.on_fault, self.on_recovered = on_fault, on_recovered
         self.fault: str | None = None
 
@@ -65,22 +65,23 @@ class Wheels:
         return self._do(self._neutral)
 
     def _neutral(self) -> None:
-        self.throttle.neutral()
-        self.steering.center()
+        self.outputs.write_neutral(1)
 
     def arm(self) -> None:
-        """Wake the chip, then neutral before anything else (the ESC arms on it)."""
+        """Start the chip, then neutral before anything else (the ESC arms on it)."""
         self.pwm.init()
         self._neutral()
 
     def safe_stop(self) -> None:
-        """The last writes of every exit path: neutral pulses, with one more try."""
-        for attempt in (1, 2):
-            try:
-                self._neutral()
-                return
-            except OSError as exc:
-                log.error("could not write neutral pulses (attempt %d): %s", attempt, exc)
+        """The last writes of every exit path: neutral pulses, tried SAFE_ATTEMPTS times."""
+
+        def failed(attempt: int, exc: OSError) -> None:
+            log.error("could not write neutral pulses (attempt %d): %s", attempt, exc)
+
+        try:
+            self.outputs.write_neutral(SAFE_ATTEMPTS, on_error=failed)
+        except OSError:
+            pass  # logged above; nothing more can be written
 
     def check_bus(self, retry: bool) -> None:
         """Reads MODE1: a bus or chip lost while nobody drives is found before the next command."""
@@ -90,10 +91,10 @@ class Wheels:
             if not self.fault:
                 self._failed(exc)
             return
-        if mode1 & SLEEP_BIT and not self.fault:
+        if needs_init(mode1) and not self.fault:
             # The chip lost power or was reset: its outputs are off. Wake it, back at neutral.
             self._failed(OSError("the PCA9685 is asleep (power loss or reset?)"))
-            self._do(lambda: (self.pwm.init(), self._neutral()))
+            self._do(lambda: self.outputs.write_neutral(1, wake=True))
         elif self.fault and retry:
             self.neutral()
 

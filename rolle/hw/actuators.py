@@ -1,15 +1,25 @@
-"""Steering servo and ESC: values in [-1, 1] to calibrated pulse widths.
+"""Steering servo and ESC: values in [-1, 1] to calibrated pulse widths; the one way to neutral.
 
 The mapping is piecewise linear through three calibrated points, so centre and
 neutral are exact whatever the servo's asymmetry. -1 is full left / full reverse.
+
+`Outputs` is the chip with its two channels, and `Outputs.write_neutral` is how
+everything stops the car: the daemon's wheels, `rolle calibrate`, `rolle neutral`
+and the simulator's set-up. Throttle first, then steering.
 """
 
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
+from typing import Protocol
 
 from rolle.config import SteeringConfig, ThrottleConfig
 from rolle.hw.pca9685 import PCA9685
+
+SAFE_ATTEMPTS = 3  # a safe stop's tries, each after the driver's own retry
+RETRY_S = 0.05  # between them: a glitching bus gets a moment
 
 
 def clamp(value: float) -> float:
@@ -44,6 +54,10 @@ class Steering:
 
     def center(self) -> None:
         self.set(0.0)
+
+    def neutral(self) -> None:
+        """Centred: the steering's neutral."""
+        self.center()
 
 
 class Throttle:
@@ -84,3 +98,47 @@ class Throttle:
         us = self.neutral_pulse_us()
         self.pwm.set_pulse_us(self.cfg.channel, us)
         self.pulse_us = us
+
+
+class Channel(Protocol):
+    """An output that knows its safe pulse: `Throttle` (neutral), `Steering` (centred),
+    or `rolle calibrate`'s raw channels."""
+
+    def neutral(self) -> None: ...
+
+
+class Outputs:
+    """The PCA9685 and the car's two channels."""
+
+    def __init__(self, pwm: PCA9685, steering: Channel, throttle: Channel) -> None:
+        self.pwm, self.steering, self.throttle = pwm, steering, throttle
+
+    def ensure_awake(self) -> int:
+        """Starts the chip if it is not running (power lost, reset, asleep); MODE1 then."""
+        return self.pwm.ensure_awake()
+
+    def write_neutral(
+        self,
+        attempts: int = SAFE_ATTEMPTS,
+        *,
+        wake: bool = False,
+        on_error: Callable[[int, OSError], None] | None = None,
+    ) -> None:
+        """Neutral throttle, then centred steering (after `ensure_awake` if `wake`).
+
+        The whole is tried up to `attempts` times; `on_error(attempt, exc)` hears each
+        failure, and the last one is raised.
+        """
+        for attempt in range(1, attempts + 1):
+            try:
+                if wake:
+                    self.ensure_awake()
+                self.throttle.neutral()  # throttle first: it is the one that matters
+                self.steering.neutral()
+                return
+            except OSError as exc:
+                if on_error is not None:
+                    on_error(attempt, exc)
+                if attempt == attempts:
+                    raise
+                time.sleep(RETRY_S)

@@ -50,6 +50,12 @@ def period_us(prescale: int, oscillator_hz: float = DEFAULT_OSCILLATOR_HZ) -> fl
     return (prescale + 1) * TICKS / oscillator_hz * 1e6
 
 
+def needs_init(mode1: int) -> bool:
+    """A chip asleep (power-on, reset, `no_pulse`) or without auto-increment was not set up by us:
+    its outputs are off or its block writes would not reach a channel's four registers."""
+    return bool(mode1 & SLEEP) or not mode1 & AI
+
+
 def decode_channel(regs: list[int], period: float) -> float:
     """ON_L, ON_H, OFF_L, OFF_H to the high time in microseconds (0 when full off)."""
     on_l, on_h, off_l, off_h = regs
@@ -98,6 +104,23 @@ class PCA9685:
     def probe(self) -> int:
         """Read MODE1; raises OSError when nothing answers at the address."""
         return self._retry(self.bus.read_byte_data, self.address, MODE1)
+
+    def ensure_awake(self) -> int:
+        """Starts a chip that is not running (see `needs_init`); returns MODE1 as it is then.
+
+        A chip already running keeps its PWM period, and this driver adopts that period
+        (PRESCALE read back), so the pulses written are the pulses meant even when another
+        process, with another frequency in its config, started the chip.
+        """
+        mode1 = self.probe()
+        if needs_init(mode1):
+            self.init()
+            return self.probe()
+        prescale = self._retry(self.bus.read_byte_data, self.address, PRESCALE)
+        if PRESCALE_MIN <= prescale <= PRESCALE_MAX and prescale != self.prescale:
+            self.prescale = prescale
+            self.period_us = period_us(prescale, self.oscillator_hz)
+        return mode1
 
     def ticks_for(self, pulse_us: float) -> int:
         ticks = round(pulse_us * TICKS / self.period_us)
