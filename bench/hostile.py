@@ -25,10 +25,15 @@ Then the time from a SIGKILL of the daemon (what the OOM killer sends) to neutra
 the chip via the unit's ExecStopPost (`rolle neutral`), against a fake chip that
 outlives the daemon (tests/fakecar.py), median over --kills.
 
+`--only neutral`: `rolle neutral` alone, started on a chip left driving forward, with a
+valid config and with one broken outside the keys neutral reads (a typo in [camera]):
+the time from the process's start to the neutral throttle on the chip (the bench polls
+the chip's register file) and to its exit, median over --neutrals.
+
 The daemon gets systemd's default of 1024 open files unless --nofile says otherwise
 (the unit sets LimitNOFILE=4096). Run it niced:
 
-    nice -n 19 python bench/hostile.py [--messages 1000] [--stops 50] [--kills 5] [--only NAME] [--nofile N]
+    nice -n 19 python bench/hostile.py [--messages 1000] [--stops 50] [--kills 5] [--neutrals 15] [--only NAME] [--nofile N]
 """
 
 from __future__ import annotations
@@ -372,6 +377,63 @@ def kill_to_neutral(kills: int) -> dict:
     }
 
 
+def _driving_chip(path: Path) -> None:
+    """A register file holding what a daemon that died left: awake, forward throttle."""
+    import fakecar
+
+    from rolle.hw.actuators import Steering, Throttle
+    from rolle.hw.pca9685 import PCA9685
+
+    cfg = Config()
+    pwm = PCA9685(fakecar.shared_bus(path, cfg), frequency_hz=cfg.hw.pwm_frequency_hz)
+    pwm.init()
+    Throttle(pwm, cfg.throttle).set(0.8)
+    Steering(pwm, cfg.steering).set(1.0)
+    assert fakecar.chip_pulse_us(path, 8) > 1650
+
+
+def neutral_start_to_write(runs: int) -> list[dict]:
+    """`rolle neutral` (through tests/fakecar.py's file chip): start -> neutral on the chip."""
+    import fakecar
+
+    configs = {
+        "valid": "[throttle]\nneutral_us = 1500.0\n",
+        "broken_camera": "[camera]\nsorce = 1\n",
+    }
+    rows = []
+    for name, text in configs.items():
+        to_write, to_exit, codes = [], [], []
+        for _ in range(runs):
+            with tempfile.TemporaryDirectory() as tmp:
+                chip, config = Path(tmp) / "chip", Path(tmp) / "rolle.toml"
+                config.write_text(text)
+                _driving_chip(chip)
+                argv = fakecar.command("neutral", "--config", str(config), chip=chip)
+                started = time.perf_counter()
+                proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                wrote = None
+                while wrote is None and proc.poll() is None:
+                    if abs(fakecar.chip_pulse_us(chip, 8) - 1500) < 5:
+                        wrote = time.perf_counter()
+                    time.sleep(0.0005)  # polls at 2 kHz, leaving the CPU to the process timed
+                code = proc.wait()
+                ended = time.perf_counter()
+                if wrote is None and abs(fakecar.chip_pulse_us(chip, 8) - 1500) < 5:
+                    wrote = ended  # written in the last moment before the exit
+                codes.append(code)
+                to_exit.append((ended - started) * 1e3)
+                if wrote is not None:
+                    to_write.append((wrote - started) * 1e3)
+        row = {"scenario": "neutral", "config": name, "runs": runs, "wrote": len(to_write),
+               "exit_codes": sorted(set(codes)),
+               "exit_median_ms": round(statistics.median(to_exit), 1)}  # fmt: skip
+        if to_write:
+            row["start_to_write_median_ms"] = round(statistics.median(to_write), 1)
+            row["start_to_write_max_ms"] = round(max(to_write), 1)
+        rows.append(row)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -379,7 +441,12 @@ def main() -> None:
     ap.add_argument("--messages", type=int, default=1000, help="drive messages (default 1000)")
     ap.add_argument("--stops", type=int, default=50, help="Stops per scenario (default 50)")
     ap.add_argument("--kills", type=int, default=5, help="SIGKILLs to time (default 5)")
-    ap.add_argument("--only", choices=[*SCENARIOS, "kill"], help="one scenario (default: all)")
+    ap.add_argument(
+        "--neutrals", type=int, default=15, help="`rolle neutral` runs to time (default 15)"
+    )
+    ap.add_argument(
+        "--only", choices=[*SCENARIOS, "kill", "neutral"], help="one scenario (default: all)"
+    )
     ap.add_argument(
         "--nofile",
         type=int,
@@ -399,8 +466,12 @@ def main() -> None:
         return
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(args.nofile, hard), hard))
-    names = [args.only] if args.only else [*SCENARIOS, "kill"]
+    names = [args.only] if args.only else [*SCENARIOS, "kill", "neutral"]
     for name in names:
+        if name == "neutral":
+            for row in neutral_start_to_write(args.neutrals):
+                print(json.dumps(row), flush=True)
+            continue
         row = kill_to_neutral(args.kills) if name == "kill" else scenario(name, args)
         print(json.dumps({"scenario": name, **row} if name == "kill" else row), flush=True)
 

@@ -10,6 +10,7 @@ import dataclasses
 import difflib
 import math
 import os
+import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -523,14 +524,18 @@ def load(path: str | os.PathLike | None) -> Config:
     """Read a config file, or return the embedded defaults for None."""
     if path is None:
         return Config().validate()
-    p = Path(path)
+    return loads(_read(Path(path)), str(path))
+
+
+def _read(p: Path) -> str:
     try:
-        text = p.read_text(encoding="utf-8")
+        return p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(f"config file {p} does not exist") from None
     except OSError as exc:
         raise ConfigError(f"cannot read config file {p}: {exc.strerror}") from None
-    return loads(text, str(p))
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {p} is not UTF-8 text") from None
 
 
 def loads(text: str, source: str = "config") -> Config:
@@ -547,3 +552,114 @@ def loads(text: str, source: str = "config") -> Config:
 
 def as_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
+
+
+# -- a few keys from a file that may be broken elsewhere (`rolle neutral`) --
+
+
+@dataclass(frozen=True)
+class Partial:
+    """What `load_keys` read: a Config with the asked-for keys (defaults for the rest)."""
+
+    config: Config
+    error: str | None  # why the whole file does not load (None: it does)
+    defaulted: tuple[str, ...] = ()  # asked-for keys the file has but that could not be used
+
+
+_HEADER = re.compile(r"^\s*\[\s*([A-Za-z0-9_-]+)\s*\]\s*(#.*)?$")
+_KEY = re.compile(r"^\s*([A-Za-z0-9_-]+)\s*=")
+
+
+def load_keys(
+    path: str | os.PathLike, keys: dict[str, tuple[str, ...]], required: tuple[str, ...] = ()
+) -> Partial:
+    """Only `keys` ({section: names}) from the file, each checked on its own; defaults for the rest.
+
+    The rest of the file may be broken (an unknown key, a bad value, even a TOML syntax
+    error: then each `key = value` line is read alone, under the last [section] seen).
+    An asked-for key that is unreadable or impossible takes its default and is named in
+    `defaulted`, unless it is in `required` ("section.key"): then it is a ConfigError,
+    as a missing or unreadable file is.
+    """
+    p = Path(path)
+    text = _read(p)
+    try:
+        return Partial(loads(text, str(p)), None)
+    except ConfigError as exc:
+        error = str(exc)
+    try:
+        data, unreadable = tomllib.loads(text), set()
+    except tomllib.TOMLDecodeError:
+        data, unreadable = _line_by_line(text)
+    hints = typing.get_type_hints(Config)
+    sections, defaulted = {}, []
+    for section, names in keys.items():
+        table = data.get(section)
+        table = table if isinstance(table, dict) else {}
+        cls = hints[section]
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        values, bad = {}, {}
+        for name in names:
+            if f"{section}.{name}" in unreadable:
+                bad[name] = "unreadable"
+            elif name in table:
+                try:
+                    values[name] = _coerce(section, fields[name], table[name])
+                except ConfigError as exc:
+                    bad[name] = str(exc)
+        kept = _valid_subset(cls, values, names, bad)
+        sections[section] = cls(**kept)
+        for name, why in bad.items():
+            if f"{section}.{name}" in required:
+                raise ConfigError(f"{p}: {section}.{name} cannot be used ({why})")
+            defaulted.append(f"{section}.{name}")
+    return Partial(Config(**sections), error, tuple(defaulted))
+
+
+def _valid_subset(cls, values: dict, order: tuple[str, ...], bad: dict) -> dict:
+    """All of `values` if the section validates with them, else the ones added in `order` that
+    keep it valid; each one left out is put in `bad` with the reason."""
+    try:
+        cls(**values).validate()
+        return values
+    except ConfigError:
+        pass
+    kept: dict = {}
+    for name in order:
+        if name not in values:
+            continue
+        try:
+            cls(**kept, **{name: values[name]}).validate()
+        except ConfigError as exc:
+            bad[name] = str(exc)
+            continue
+        kept[name] = values[name]
+    return kept
+
+
+def _line_by_line(text: str) -> tuple[dict, set[str]]:
+    """What a file with a TOML syntax error still says, and the `section.key`s that do not parse."""
+    data: dict[str, dict] = {}
+    unreadable: set[str] = set()
+    section: str | None = None
+    for line in text.splitlines():
+        header = _HEADER.match(line)
+        if header:
+            section = header.group(1)
+            continue
+        key = _KEY.match(line)
+        if not key:
+            continue
+        try:
+            item = tomllib.loads(line)
+        except tomllib.TOMLDecodeError:
+            if section is not None:
+                unreadable.add(f"{section}.{key.group(1)}")
+            continue
+        if section is None:  # a top-level inline table: steering = { center_us = 1500 }
+            for name, table in item.items():
+                if isinstance(table, dict):
+                    data.setdefault(name, {}).update(table)
+        else:
+            data.setdefault(section, {}).update(item)
+    return data, unreadable

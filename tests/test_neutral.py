@@ -86,6 +86,118 @@ def test_stopped_output_is_checked_in_the_config():
         Config().replace(hw={"stopped_output": "off"})
 
 
+# -- a config broken anywhere but where neutral reads: neutral all the same --
+
+
+def neutral_with(tmp_path, monkeypatch, capsys, text: str, bus: FakeBus | None = None):
+    """`rolle neutral --config FILE` on a driving chip: (exit code, stdout, stderr, the bus)."""
+    path = tmp_path / "rolle.toml"
+    path.write_text(text)
+    bus = bus if bus is not None else driving(Config())
+    monkeypatch.setattr(hardware, "open_bus", lambda cfg: bus)
+    code = cli.main(["neutral", "--config", str(path)])
+    out, err = capsys.readouterr()
+    return code, out, err, bus
+
+
+def test_a_typo_in_camera_still_writes_neutral_with_one_warning_line(tmp_path, monkeypatch, capsys):
+    code, out, err, bus = neutral_with(
+        tmp_path, monkeypatch, capsys, '[camera]\nsorce = "sim"\n[throttle]\nneutral_us = 1540\n'
+    )
+    assert code == 0
+    assert output_us(bus, 8) == pytest.approx(1540, abs=TICK)  # the file's neutral, not a default
+    assert output_us(bus, 0) == pytest.approx(1500, abs=TICK)
+    (line,) = err.splitlines()
+    assert line.startswith("rolle neutral: warning: ")
+    assert "unknown key camera.sorce (did you mean 'source'?)" in line
+    assert "neutral used only the keys it needs" in line
+    assert "throttle ch 8 = 1540 us" in out
+
+
+def test_bad_values_outside_what_neutral_reads_cost_a_warning_not_the_stop(
+    tmp_path, monkeypatch, capsys
+):
+    text = (
+        "[throttle]\nchannel = 3\nmax_forward = 7.0\n[steering]\nchannel = 5\ninvert = 1\n"
+        '[autopilot]\nthreads = 99\n[server]\nport = "http"\n'
+    )
+    bus = FakeBus()
+    code, _out, err, bus = neutral_with(tmp_path, monkeypatch, capsys, text, bus)
+    assert code == 0
+    assert output_us(bus, 3) == pytest.approx(1500, abs=TICK)
+    assert output_us(bus, 5) == pytest.approx(1500, abs=TICK)
+    assert len(err.splitlines()) == 1 and "warning" in err
+
+
+def test_a_toml_syntax_error_elsewhere_is_read_around(tmp_path, monkeypatch, capsys):
+    text = (
+        "[camera]\nwidth = 320\nheight = = 240\n[sim\nlight = 2\n"
+        "[throttle]\nchannel = 4\nneutral_us = 1460.0  # my ESC\n[steering]\ncenter_us = 1520\n"
+    )
+    code, _out, err, bus = neutral_with(tmp_path, monkeypatch, capsys, text, FakeBus())
+    assert code == 0
+    assert output_us(bus, 4) == pytest.approx(1460, abs=TICK)
+    assert output_us(bus, 0) == pytest.approx(1520, abs=TICK)
+    (line,) = err.splitlines()
+    assert "is not valid TOML" in line
+
+
+def test_a_needed_key_that_cannot_be_used_takes_its_default_and_is_named(
+    tmp_path, monkeypatch, capsys
+):
+    text = '[throttle]\nneutral_us = 1950\n[steering]\ncenter_us = "straight"\n'
+    code, _out, err, bus = neutral_with(tmp_path, monkeypatch, capsys, text)
+    assert code == 0
+    assert output_us(bus, 8) == pytest.approx(1500, abs=TICK)  # never the 1950 of the file
+    assert output_us(bus, 0) == pytest.approx(1500, abs=TICK)
+    (line,) = err.splitlines()
+    assert "with defaults for steering.center_us, throttle.neutral_us" in line
+
+
+def test_without_a_readable_backend_neutral_says_so_and_exits_2(tmp_path, monkeypatch, capsys):
+    code, _out, err, _bus = neutral_with(tmp_path, monkeypatch, capsys, '[hw]\nbackend = "pii"\n')
+    assert code == 2
+    (line,) = err.splitlines()
+    assert "hw.backend cannot be used" in line and "'sim', 'pi'" in line
+
+
+def test_a_running_chip_keeps_its_period_whatever_the_config_says(tmp_path, monkeypatch, capsys):
+    cfg = Config().replace(hw={"pwm_frequency_hz": 50.0})
+    bus = driving(cfg)  # the daemon ran the chip at 50 Hz; the file now says 60
+    code, _out, _err, bus = neutral_with(
+        tmp_path, monkeypatch, capsys, "[hw]\npwm_frequency_hz = 60.0\n", bus
+    )
+    assert code == 0
+    assert output_us(bus, 8) == pytest.approx(1500, abs=TICK)
+
+
+def test_steering_on_the_throttles_channel_is_not_written_over_neutral(
+    tmp_path, monkeypatch, capsys
+):
+    text = "[steering]\nchannel = 8\ncenter_us = 1800\nleft_us = 1700\nright_us = 1900\n"
+    code, out, _err, bus = neutral_with(tmp_path, monkeypatch, capsys, text)
+    assert code == 0
+    assert output_us(bus, 8) == pytest.approx(1500, abs=TICK)
+    assert "steering not written (same channel)" in out
+
+
+def test_rolle_neutral_imports_no_camera_code(tmp_path):
+    """Neither numpy nor OpenCV: ExecStopPost must start fast on a Pi and not need them."""
+    config = tmp_path / "rolle.toml"
+    config.write_text('[camera]\nsorce = "sim"\n')
+    probe = (
+        "import sys\n"
+        "from rolle import cli\n"
+        f"code = cli.main(['neutral', '--config', {str(config)!r}])\n"
+        "heavy = sorted({'numpy', 'cv2', 'onnxruntime', 'aiohttp'} & set(sys.modules))\n"
+        "print('CODE', code, 'HEAVY', heavy)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, cwd=tmp_path
+    )
+    assert "CODE 0 HEAVY []" in done.stdout, done.stdout + done.stderr
+
+
 async def test_a_sigkilled_daemon_leaves_forward_throttle_and_the_units_stop_command_ends_it(
     tmp_path,
 ):
