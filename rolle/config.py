@@ -26,6 +26,7 @@ class ConfigError(UserError, ValueError):
 AWB_MODES = ("auto", "incandescent", "tungsten", "fluorescent", "indoor", "daylight", "cloudy")
 PULSE_MIN_US = 500.0
 PULSE_MAX_US = 2500.0
+SAFE_NEUTRAL_US = (1400.0, 1600.0)  # car ESCs stop at 1500 us, give or take a trim
 
 
 def default_data_dir() -> Path:
@@ -86,8 +87,9 @@ class ThrottleConfig:
     arm_seconds: float = 1.0  # neutral held at start so the ESC arms
     # Every failsafe and the ESC's arming write neutral_us: it must sit in this window
     # (car ESCs stop at 1500 us, give or take a trim) unless neutral_override says otherwise.
-    neutral_min_us: float = 1400.0
-    neutral_max_us: float = 1600.0
+    # The window may be narrowed; reaching outside SAFE_NEUTRAL_US needs the override too.
+    neutral_min_us: float = SAFE_NEUTRAL_US[0]
+    neutral_max_us: float = SAFE_NEUTRAL_US[1]
     neutral_override: bool = False
 
     def validate(self) -> None:
@@ -101,6 +103,13 @@ class ThrottleConfig:
             raise ConfigError(
                 f"throttle.neutral_min_us {self.neutral_min_us:g} must be below "
                 f"throttle.neutral_max_us {self.neutral_max_us:g}"
+            )
+        low, high = SAFE_NEUTRAL_US
+        if not self.neutral_override and (self.neutral_min_us < low or self.neutral_max_us > high):
+            raise ConfigError(
+                f"throttle.neutral_min_us..neutral_max_us = {self.neutral_min_us:g}..{self.neutral_max_us:g} us "
+                f"reaches outside the safe neutral window {low:g}..{high:g} us; to widen or move it "
+                "for an ESC that really stops there, set throttle.neutral_override = true"
             )
         if not self.neutral_override and not (
             self.neutral_min_us <= self.neutral_us <= self.neutral_max_us

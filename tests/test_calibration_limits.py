@@ -35,11 +35,40 @@ def test_the_override_allows_a_neutral_outside_the_window(tmp_path):
     assert config.load(p).throttle.neutral_us == 1100.0
 
 
-def test_the_window_is_configurable_and_must_be_ordered():
-    cfg = config.Config().replace(throttle={"neutral_min_us": 1450, "neutral_max_us": 1700})
-    assert cfg.replace(throttle={"neutral_us": 1680}).throttle.neutral_us == 1680
+def test_the_window_can_be_narrowed_and_must_be_ordered():
+    cfg = config.Config().replace(throttle={"neutral_min_us": 1450, "neutral_max_us": 1550})
+    with pytest.raises(ConfigError, match="outside the safe neutral window 1450..1550 us"):
+        cfg.replace(throttle={"neutral_us": 1580})
     with pytest.raises(ConfigError, match="neutral_min_us 1600 must be below"):
-        config.Config().replace(throttle={"neutral_min_us": 1600, "neutral_max_us": 1400})
+        config.Config().replace(
+            throttle={"neutral_min_us": 1600, "neutral_max_us": 1400, "neutral_override": True}
+        )
+
+
+@pytest.mark.parametrize("window", [(1450, 1700), (1300, 1500), (1000, 2000)])
+def test_moving_the_window_outside_1400_1600_needs_the_override(window):
+    low, high = window
+    with pytest.raises(ConfigError) as info:
+        config.Config().replace(throttle={"neutral_min_us": low, "neutral_max_us": high})
+    text = str(info.value)
+    assert "\n" not in text
+    assert f"neutral_max_us = {low}..{high} us reaches outside the safe neutral window" in text
+    assert "throttle.neutral_override = true" in text
+    # With the override (an ESC measured to stop there), the same window is accepted.
+    cfg = config.Config().replace(
+        throttle={"neutral_min_us": low, "neutral_max_us": high, "neutral_override": True}
+    )
+    assert (cfg.throttle.neutral_min_us, cfg.throttle.neutral_max_us) == (low, high)
+
+
+def test_the_window_moved_without_the_override_cannot_let_neutral_sit_at_1950(tmp_path):
+    """Finding 8: the window alone must not be the way around the safe neutral."""
+    p = tmp_path / "rolle.toml"
+    p.write_text(
+        "[throttle]\nneutral_us = 1950.0\nneutral_min_us = 1900.0\nneutral_max_us = 2000.0\n"
+    )
+    with pytest.raises(ConfigError, match="neutral_override = true"):
+        config.load(p)
 
 
 def test_failsafe_neutral_never_leaves_the_calibrated_range_even_unvalidated():
