@@ -6,6 +6,11 @@ daemon exits non-zero after stopping the car on a lost I2C bus, and systemd
 brings it back, which re-arms the ESC with neutral. Whatever ends the daemon, even
 SIGKILL or the OOM killer, `rolle neutral` runs after it (`ExecStopPost`); a frozen
 event loop stops the watchdog pings (`Type=notify`, `WatchdogSec`) and is killed.
+
+It is sandboxed (`systemd-analyze security` rates it about 2 OK; tests/test_service_sandbox.py
+checks the bound): the OS read-only, the home folders read-only but for the config's
+folder and the data folder, no privileges, only the I2C, camera and USB-serial devices,
+and a system-call filter.
 """
 
 from __future__ import annotations
@@ -57,6 +62,47 @@ TimeoutStopSec=10
 # systemd's default of 1024 open files is too few for a car under a connection flood.
 LimitNOFILE={nofile}
 
+# The sandbox (systemd-analyze security rolle.service). The daemon serves the network and
+# loads models from it: if it is ever subverted, it can reach only what a car needs.
+# The OS is read-only; of the home folders, only where Save writes the config and where
+# the runs and models go are writable.
+ProtectSystem=strict
+ProtectHome=read-only
+ReadWritePaths={writable}
+PrivateTmp=yes
+UMask=0027
+# No privileges to gain or keep: the daemon needs none.
+NoNewPrivileges=yes
+CapabilityBoundingSet=
+RestrictSUIDSGID=yes
+LockPersonality=yes
+RestrictRealtime=yes
+RestrictNamespaces=yes
+# Devices: the PCA9685's I2C bus, the cameras (V4L2, libcamera's media nodes and DMA heaps,
+# the Pi's VideoCore), a Pilot on USB serial; nothing else but /dev/null and the like.
+DevicePolicy=closed
+DeviceAllow=char-i2c rw
+DeviceAllow=char-video4linux rw
+DeviceAllow=char-media rw
+DeviceAllow=char-dma_heap rw
+DeviceAllow=char-vchiq rw
+DeviceAllow=char-vcsm-cma rw
+DeviceAllow=char-ttyACM rw
+DeviceAllow=char-ttyUSB rw
+ProtectClock=yes
+ProtectHostname=yes
+ProtectKernelTunables=yes
+ProtectKernelModules=yes
+ProtectKernelLogs=yes
+ProtectControlGroups=yes
+ProtectProc=invisible
+# The web page and MQTT (IPv4, IPv6), sd_notify and the journal (UNIX), udev (netlink).
+RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_NETLINK
+SystemCallArchitectures=native
+SystemCallFilter=@system-service
+SystemCallFilter=~@privileged
+SystemCallErrorNumber=EPERM
+
 [Install]
 WantedBy=multi-user.target
 """
@@ -88,19 +134,61 @@ def render_unit(
     command: list[str] | None = None,
     groups: tuple[str, ...] = (),
     workdir: str | None = None,
+    data_dir: str | os.PathLike | None = None,
 ) -> str:
+    """The unit. `data_dir` (default: the user's ~/.local/share/rolle) and the config's
+    folder are the only writable places outside /tmp."""
     rolle = command or rolle_command()
     serve = [*rolle, "serve", "--config", str(config_path)]
     neutral = [*rolle, "neutral", "--config", str(config_path)]
+    if data_dir is None:
+        data_dir = Path(_home(user)) / ".local" / "share" / "rolle"
     return UNIT_TEMPLATE.format(
         user=user,
         groups=f"SupplementaryGroups={' '.join(groups)}\n" if groups else "",
         workdir=_quote(workdir or str(Path(config_path).parent)),
         exec_start=" ".join(_quote(a) for a in serve),
         exec_stop_post=" ".join(_quote(a) for a in neutral),
+        writable=" ".join(_quote(str(d)) for d in writable_dirs(config_path, data_dir)),
         watchdog_s=WATCHDOG_S,
         nofile=NOFILE,
     )
+
+
+def writable_dirs(config_path: str | os.PathLike, data_dir: str | os.PathLike) -> list[Path]:
+    """The config's folder (Save replaces the file through a temporary one beside it, and
+    keeps a .bak) and the data folder, leaving out one that lies inside the other."""
+    dirs = [Path(config_path).parent, Path(data_dir)]
+    kept = [d for d in dirs if not any(o != d and d.is_relative_to(o) for o in dirs)]
+    return list(dict.fromkeys(kept))
+
+
+def _home(user: str) -> str:
+    try:
+        return pwd.getpwnam(user).pw_dir
+    except KeyError:
+        return f"/home/{user}"
+
+
+def data_dir_for(cfg: config_mod.Config, user: str) -> Path:
+    """Where the daemon, run as `user`, keeps its runs and models (`~` is that user's)."""
+    if cfg.record.data_dir:
+        path = cfg.record.data_dir
+        if path == "~" or path.startswith("~/"):
+            path = _home(user) + path[1:]
+        return Path(path).absolute()
+    return Path(_home(user)) / ".local" / "share" / "rolle"
+
+
+def make_data_dir(path: Path, user: str) -> None:
+    """The data folder must exist before the unit starts: systemd mounts it writable, and
+    the daemon could not create it in a read-only home. Made for `user` when run as root."""
+    missing = [p for p in (path, *path.parents) if not p.exists()]
+    path.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() == 0 and missing:
+        entry = pwd.getpwnam(user)
+        for made in missing:
+            os.chown(made, entry.pw_uid, entry.pw_gid)
 
 
 def _invoking_user() -> str:
@@ -152,7 +240,10 @@ def install_service_command(args) -> int:
             "refusing to run the car's daemon as root: run this with sudo from your own login, "
             "or pass --user NAME"
         )
-    unit = render_unit(config_path, user, groups=_existing_groups(HARDWARE_GROUPS))
+    data_dir = data_dir_for(cfg, user)
+    unit = render_unit(
+        config_path, user, groups=_existing_groups(HARDWARE_GROUPS), data_dir=data_dir
+    )
     if args.print:
         sys.stdout.write(unit)
         return 0
@@ -170,7 +261,14 @@ def install_service_command(args) -> int:
         ) from None
     except OSError as exc:
         raise UserError(f"cannot write {target}: {exc.strerror or exc}") from None
+    try:
+        make_data_dir(data_dir, user)
+    except OSError as exc:
+        raise UserError(f"cannot make the data folder {data_dir}: {exc.strerror or exc}") from None
     print(f"wrote {target} (runs as {user}, config {config_path})")
+    print(
+        f"sandboxed: it may write only {' and '.join(map(str, writable_dirs(config_path, data_dir)))}"
+    )
     if cfg.hw.backend != "pi":
         print('note: this config has hw.backend = "sim": the service will run the simulator')
     print("start it now and at every boot:")
