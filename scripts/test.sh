@@ -4,8 +4,10 @@
 #
 # System packages (Debian, Ubuntu), through apt-get as root or with sudo: Python's venv
 # module, Chromium for the browser tests, the AVR toolchain and simavr for the Pilot
-# firmware, systemd for systemd-analyze, Mosquitto for the MQTT bridge's tests. A
-# package the distribution lacks is named and the tests that need it are skipped.
+# firmware, systemd for systemd-analyze, Mosquitto for the MQTT bridge's tests, openssl
+# for its TLS certificates. A package the distribution lacks, or one nobody here may
+# install (not root, no sudo), is named, and the tests that need it are skipped: listed
+# in one line at the end. With CI=true such a skip fails the run instead (tests/conftest.py).
 #
 # Python packages go into a virtual environment: $PYTHON's if set (a venv's python),
 # else the active one ($VIRTUAL_ENV), else .venv/ in this clone, made here. Current
@@ -14,39 +16,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(python3 python3-venv chromium gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev systemd make gcc mosquitto)
-if command -v apt-get >/dev/null 2>&1; then
-  missing=()
-  for pkg in "${APT_PACKAGES[@]}"; do
-    dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
-  done
-  if [ ${#missing[@]} -gt 0 ]; then
-    SUDO=()
-    if [ "$(id -u)" -ne 0 ]; then
-      if command -v sudo >/dev/null 2>&1; then
-        SUDO=(sudo)
-      else
-        echo "not root and no sudo: cannot install ${missing[*]}; the tests that need them are skipped" >&2
-        missing=()
-      fi
-    fi
-  fi
-  if [ ${#missing[@]} -gt 0 ]; then
-    "${SUDO[@]}" apt-get update -qq
-    found=()
-    for pkg in "${missing[@]}"; do
-      if apt-cache policy "$pkg" 2>/dev/null | grep -q "Candidate: [^(]"; then
-        found+=("$pkg")
-      else
-        echo "this distribution has no package $pkg: the tests that need it are skipped" >&2
-      fi
-    done
-    if [ ${#found[@]} -gt 0 ]; then
-      echo "installing Debian packages: ${found[*]}"
-      "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${found[@]}" >/dev/null
-    fi
-  fi
-fi
+bash scripts/system_packages.sh
 
 if [ -n "${PYTHON:-}" ]; then
   PY=$PYTHON
@@ -63,10 +33,11 @@ fi
 PIP=("$PY" -m pip install --quiet --disable-pip-version-check)
 
 # PyTorch for the training tests: the CPU build from PyTorch's own index (a bare "torch"
-# on Linux would pull several GB of CUDA). A torch that is already there stays, so a
-# machine with its own CPU build (CI's, see .ci/run) installs it first.
+# on Linux would pull several GB of CUDA); if that index does not answer within seconds,
+# a CPU build from the configured index, else a stop that says how to get one
+# (scripts/install_torch.py). A torch that is already there stays.
 if ! "$PY" -c "import torch" 2>/dev/null; then
-  "${PIP[@]}" "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu
+  "$PY" scripts/install_torch.py
 fi
 "${PIP[@]}" -e ".[dev,train]"
 "$PY" -m ruff check rolle tests bench

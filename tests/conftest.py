@@ -1,4 +1,11 @@
-"""Shared fixtures: the whole daemon in-process against FakeBus and a simulated camera."""
+"""Shared fixtures: the whole daemon in-process against FakeBus and a simulated camera.
+
+Also the rules for skips that a missing system package causes. A skip whose reason says
+how to install what it lacks, `(apt-get install PKG ...)` (or `apt install`), is one: at
+the end of the run one line lists those packages and how many tests each cost, and with
+CI=true each such skip is a failure instead, naming the package, since CI installs them
+all (scripts/test.sh) and must not go green on a machine that silently lacks one.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +13,7 @@ import asyncio
 import contextlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -24,20 +32,78 @@ from rolle.hw.fakebus import FakeBus
 TOKEN = "test-token-0123456789"
 
 _WORLDS: str | None = None
+_HOMES: str | None = None
 
 
 def pytest_configure(config):
     """Built worlds go to a folder of this session's (and its subprocesses'), never the
-    user's ~/.cache; tests of the cache itself point it elsewhere."""
-    global _WORLDS
+    user's ~/.cache; tests of the cache itself point it elsewhere.
+
+    The per-user folders are this session's too (XDG_DATA_HOME, XDG_CONFIG_HOME): a test
+    that reads a default (the data folder, its token, a config file found by search) never
+    sees, or touches, those of a daemon the user left running (the README's first command).
+    Tests that start `rolle serve` pass `--port 0` for the same reason."""
+    global _WORLDS, _HOMES
     if "ROLLE_WORLD_CACHE" not in os.environ:
         _WORLDS = tempfile.mkdtemp(prefix="rolle-test-worlds-")
         os.environ["ROLLE_WORLD_CACHE"] = _WORLDS
+    _HOMES = tempfile.mkdtemp(prefix="rolle-test-home-")
+    for name in ("XDG_DATA_HOME", "XDG_CONFIG_HOME"):
+        os.environ[name] = os.path.join(_HOMES, name.lower())
 
 
 def pytest_unconfigure(config):
-    if _WORLDS is not None:
-        shutil.rmtree(_WORLDS, ignore_errors=True)
+    for folder in (_WORLDS, _HOMES):
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+# -- skips for a missing system package: listed at the end, failures in CI --
+
+APT_INSTALL = re.compile(r"\bapt(?:-get)? install ((?:[a-z0-9][a-z0-9+.-]+ ?)+)")
+_MISSING: dict[str, int] = {}  # package -> tests it cost
+
+
+def in_ci() -> bool:
+    return os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
+
+
+def missing_packages(reason: str) -> list[str]:
+    """The Debian packages a skip's reason says to install (none: not a system dependency)."""
+    m = APT_INSTALL.search(reason)
+    return m.group(1).split() if m else []
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if not report.skipped or not isinstance(report.longrepr, tuple):
+        return
+    reason = str(report.longrepr[2]).removeprefix("Skipped: ")
+    packages = missing_packages(reason)
+    if not packages:
+        return
+    for package in packages:
+        _MISSING[package] = _MISSING.get(package, 0) + 1
+    if in_ci():
+        report.outcome = "failed"
+        report.longrepr = (
+            f"CI=true: a missing system dependency is a failure, not a skip: {reason} "
+            f"(scripts/test.sh installs {' '.join(packages)})"
+        )
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if not _MISSING:
+        return
+    counts = ", ".join(f"{p} ({n} test{'s' if n > 1 else ''})" for p, n in sorted(_MISSING.items()))
+    verb = "failed (CI=true)" if in_ci() else "skipped"
+    terminalreporter.write_line(
+        f"{verb} for missing system packages: {counts}; install them with "
+        f"sudo apt-get install {' '.join(sorted(_MISSING))}, or run bash scripts/test.sh as a "
+        "user who can (root or sudo)"
+    )
 
 
 def daemon_config(tmp_path: Path, **sections) -> Config:

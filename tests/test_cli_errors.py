@@ -122,7 +122,7 @@ def test_data_dir_that_cannot_be_created_stops_before_the_hardware(tmp_path):
     car.write_text('[hw]\nbackend = "pi"\ni2c_bus = 99\n[camera]\nsource = "picamera2"\n')
     data = tmp_path / "a-file" / "data"
     line = one_line_error(
-        rolle("serve", "--config", str(car), "--data-dir", str(data), cwd=tmp_path)
+        rolle("serve", "--config", str(car), "--data-dir", str(data), "--port", "0", cwd=tmp_path)
     )
     assert f"the data dir {data} is not writable" in line
     assert "--data-dir" in line
@@ -134,7 +134,7 @@ def test_read_only_data_dir_is_one_line(tmp_path):
     data.mkdir()
     data.chmod(0o500)
     try:
-        line = one_line_error(rolle("serve", "--data-dir", str(data), cwd=tmp_path))
+        line = one_line_error(rolle("serve", "--data-dir", str(data), "--port", "0", cwd=tmp_path))
     finally:
         data.chmod(0o700)
     assert "not writable" in line and "Permission denied" in line
@@ -142,7 +142,16 @@ def test_read_only_data_dir_is_one_line(tmp_path):
 
 def test_unknown_track_lists_the_shipped_tracks(tmp_path):
     line = one_line_error(
-        rolle("serve", "--track", "nosuch", "--data-dir", str(tmp_path / "data"), cwd=tmp_path)
+        rolle(
+            "serve",
+            "--track",
+            "nosuch",
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--port",
+            "0",
+            cwd=tmp_path,
+        )  # fmt: skip
     )
     assert "nosuch" in line
     assert "paper" in line and "oval" in line  # the shipped tracks are named

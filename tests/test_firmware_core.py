@@ -23,7 +23,9 @@ CORE_C = FIRMWARE / "RollE_Pilot" / "pilot_core.c"
 TESTS_C = FIRMWARE / "tests" / "test_pilot_core.c"
 CC = shutil.which("gcc") or shutil.which("cc")
 
-pytestmark = pytest.mark.skipif(CC is None, reason="no host C compiler (gcc) on PATH")
+pytestmark = pytest.mark.skipif(
+    CC is None, reason="no host C compiler (gcc) on PATH (apt-get install gcc)"
+)
 
 C_TESTS = re.findall(r"^\s*RUN\((\w+)\);", TESTS_C.read_text(), re.M)
 

@@ -31,7 +31,7 @@ MOSQUITTO = shutil.which("mosquitto") or (
     "/usr/sbin/mosquitto" if Path("/usr/sbin/mosquitto").exists() else None
 )
 needs_mosquitto = pytest.mark.skipif(
-    MOSQUITTO is None, reason="needs the mosquitto broker (apt install mosquitto)"
+    MOSQUITTO is None, reason="needs the mosquitto broker (apt-get install mosquitto)"
 )
 # The daemon under test: a lighter camera and no model, so the broker has the CPU it needs.
 LIGHT = {"camera": {"fps": 15.0}, "autopilot": {"shipped_model": False}}

@@ -61,7 +61,7 @@ def make_certificates(folder) -> dict:
     """A test CA and a server certificate for 127.0.0.1 and localhost, signed by it."""
     openssl = shutil.which("openssl")
     if openssl is None:
-        pytest.skip("needs openssl to make test certificates")
+        pytest.skip("needs openssl to make test certificates (apt-get install openssl)")
 
     def run(*args):
         subprocess.run([openssl, *args], check=True, capture_output=True, cwd=folder)

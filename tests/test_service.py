@@ -145,7 +145,7 @@ def test_shipped_example_unit_is_what_install_service_writes():
 
 verify = pytest.mark.skipif(
     shutil.which("systemd-analyze") is None,
-    reason="systemd-analyze missing (Debian package: systemd)",
+    reason="systemd-analyze missing (apt-get install systemd)",
 )
 
 
