@@ -102,23 +102,41 @@ class ClosedLoop:
         t0 = sim.t
         for k in range(frames):
             t_k = t0 + k * self.dt
-            arrival = t_k + sim.sensor.sensing_delay()
-            if not self.skip_busy or arrival >= self._busy_until - 1e-9:
+            arrival = self.ready(t_k)
+            if arrival is not None:
                 frame = self.capture.read() if self.capture is not None else None
                 steer, thr = decide(frame)
-                st.decisions += 1
-                if self.chain.enabled:
-                    self._busy_until = arrival + self.chain.inference_s
-                    act = arrival + self.chain.after_arrival()
-                else:
-                    act = t_k
-                self._pending.append((act, steer, thr))
+                self.command(t_k, arrival, steer, thr)
                 on_frame(frame, steer, thr)
-            self._advance(t0 + (k + 1) * self.dt)
+            self.advance(t0 + (k + 1) * self.dt)
         st.seconds = frames * self.dt
         return st
 
-    def _advance(self, t_end: float) -> None:
+    # One frame in three calls, for a caller that drives the loop itself (rolle.gym): ready()
+    # before the frame is exposed, command() with the driver's answer, advance() to the next.
+
+    def ready(self, t_k: float) -> float | None:
+        """When the frame exposed at t_k reaches the software, or None when the autopilot
+        is still busy with an earlier frame and skips this one (skip_busy). Call it before
+        the frame is exposed: the exposure it waits for is the one this frame gets."""
+        arrival = t_k + self.sim.sensor.sensing_delay()
+        if not self.skip_busy or arrival >= self._busy_until - 1e-9:
+            return arrival
+        return None
+
+    def command(self, t_k: float, arrival: float, steer: float, thr: float) -> None:
+        """The driver's command for the frame at t_k, which reached it at `arrival`: it is
+        written through the actuators when the car's software would write it."""
+        self.stats.decisions += 1
+        if self.chain.enabled:
+            self._busy_until = arrival + self.chain.inference_s
+            act = arrival + self.chain.after_arrival()
+        else:
+            act = t_k
+        self._pending.append((act, steer, thr))
+
+    def advance(self, t_end: float) -> None:
+        """Run the car to simulated time t_end, writing the commands that fall due on the way."""
         sim, st = self.sim, self.stats
         v0 = sim.car.cg_velocity()
         yaw0, n0 = sim.car.s.yaw, sim.interventions

@@ -18,7 +18,7 @@ from rolle.hardware import started_actuators
 from rolle.hw.camera import Capture
 from rolle.pipeline.preprocess import crop_rows
 from rolle.sim.expert import PurePursuit, SpeedProfile
-from rolle.sim.loop import Chain, ClosedLoop
+from rolle.sim.loop import Chain, ClosedLoop, LoopStats
 from rolle.sim.simulator import Simulator
 from rolle.sim.track import Track
 
@@ -41,6 +41,25 @@ class Result:
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
+
+    @classmethod
+    def of(cls, sim: Simulator, stats: LoopStats, driver: str, seconds: float) -> Result:
+        """The score of a drive of `seconds` that has ended: the simulator's counters and
+        the closed loop's statistics (rolle.gym scores its episodes with this too)."""
+        laps = [round(t, 3) for t in sim.laps_timer.times]
+        return cls(
+            track=sim.track.name,
+            driver=driver,
+            seconds=round(seconds, 3),
+            distance_m=round(sim.distance_m, 3),
+            laps=sim.laps,
+            interventions=sim.interventions,
+            autonomy=round(autonomy(sim.interventions, seconds), 2),
+            mean_abs_cte_m=round(stats.mean_abs_cte, 4),
+            max_lateral_accel_m_s2=round(stats.max_lateral_accel, 3),
+            lap_times_s=laps,
+            best_lap_s=min(laps) if laps else None,
+        )
 
 
 def autonomy(interventions: int, elapsed_s: float) -> float:
@@ -122,17 +141,4 @@ def evaluate(
     frames = max(1, round(seconds * cfg.camera.fps))
     loop = ClosedLoop(cfg, sim, steering, throttle, capture)
     stats = loop.run(frames, driver.decide, lambda *_: None)
-    laps = [round(t, 3) for t in sim.laps_timer.times]
-    return Result(
-        track=sim.track.name,
-        driver=driver.name,
-        seconds=round(stats.seconds, 3),
-        distance_m=round(sim.distance_m, 3),
-        laps=sim.laps,
-        interventions=sim.interventions,
-        autonomy=round(autonomy(sim.interventions, stats.seconds), 2),
-        mean_abs_cte_m=round(stats.mean_abs_cte, 4),
-        max_lateral_accel_m_s2=round(stats.max_lateral_accel, 3),
-        lap_times_s=laps,
-        best_lap_s=min(laps) if laps else None,
-    )
+    return Result.of(sim, stats, driver.name, stats.seconds)

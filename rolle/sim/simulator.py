@@ -135,6 +135,23 @@ class Simulator:
             self._history.clear()
             self.sensor.reset()
 
+    def restart(self, start_index: int | None = None, sensor_seed: int | None = None) -> None:
+        """A new drive on the same world (rolle.gym's reset): simulated time back to 0, no
+        bus write still on its way to the pins, the sensor as at power-on with its noise
+        drawn from `sensor_seed` (default: the world's seed), then reset() at `start_index`.
+        The world and its renderer stay, so the same commands give the same frames again."""
+        with self._lock:
+            if start_index is not None:
+                self.start_index = start_index % self.track.n
+            self.t = 0.0
+            self._writes.clear()
+            self._pending.clear()
+            self._applied = (self.inputs.steering(), self.inputs.esc())
+            self._period = self.inputs.period_s()
+            seed = self.seed if sensor_seed is None else sensor_seed
+            self.sensor = Sensor(self.cfg, self.camera_model, seed)
+            self.reset()
+
     @property
     def _s0(self) -> float:
         return float(self.track.s[self.start_index])
