@@ -26,6 +26,7 @@ KEYS = [
     "max_lateral_accel_m_s2",
     "lap_times_s",
     "best_lap_s",
+    "wrong_way_s",
 ]
 
 

@@ -58,8 +58,14 @@ def test_state_names_the_pose_the_track_and_the_counters(daemon_sim):
     ):
         assert key in st
     assert st["track"] == "oval" and st["on_path"] is True and st["laps"] == 0
-    # The car starts on the start line: its first lap is being timed.
-    assert st["lap"] == {"count": 0, "current_s": 0.0, "last_s": None, "best_s": None}
+    # The car starts at rest on the start line: its first lap starts when it drives off.
+    assert st["lap"] == {
+        "count": 0,
+        "current_s": None,
+        "last_s": None,
+        "best_s": None,
+        "wrong_way": False,
+    }
 
 
 def test_reset_puts_the_car_back_at_the_start(daemon_sim):

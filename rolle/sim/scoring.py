@@ -18,7 +18,7 @@ from rolle.hardware import started_actuators
 from rolle.hw.camera import Capture
 from rolle.pipeline.preprocess import crop_rows
 from rolle.sim.expert import PurePursuit, SpeedProfile
-from rolle.sim.loop import Chain, ClosedLoop
+from rolle.sim.loop import Chain, ClosedLoop, LoopStats
 from rolle.sim.simulator import Simulator
 from rolle.sim.track import Track
 
@@ -38,6 +38,7 @@ class Result:
     max_lateral_accel_m_s2: float = 0.0
     lap_times_s: list[float] = field(default_factory=list)
     best_lap_s: float | None = None
+    wrong_way_s: float = 0.0  # seconds the car went against the track (laps.py)
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -122,10 +123,15 @@ def evaluate(
     frames = max(1, round(seconds * cfg.camera.fps))
     loop = ClosedLoop(cfg, sim, steering, throttle, capture)
     stats = loop.run(frames, driver.decide, lambda *_: None)
+    return result_of(sim, driver.name, stats)
+
+
+def result_of(sim: Simulator, driver: str, stats: LoopStats) -> Result:
+    """The score of a drive that has ended."""
     laps = [round(t, 3) for t in sim.laps_timer.times]
     return Result(
         track=sim.track.name,
-        driver=driver.name,
+        driver=driver,
         seconds=round(stats.seconds, 3),
         distance_m=round(sim.distance_m, 3),
         laps=sim.laps,
@@ -135,4 +141,5 @@ def evaluate(
         max_lateral_accel_m_s2=round(stats.max_lateral_accel, 3),
         lap_times_s=laps,
         best_lap_s=min(laps) if laps else None,
+        wrong_way_s=round(sim.laps_timer.wrong_way_s, 3),
     )

@@ -151,6 +151,7 @@ class Simulator:
             _, s, self.cte = self.track.locate(*self.car.centre, i)
             self.progress_m += _wrap(s - self._s, self.track.length)
             self._s = s
+            self.laps_timer.put_back(self._s0 + self.progress_m)  # facing the right way
             self._history.clear()  # no frame should show the car half-way back
 
     def step(self, dt: float, wall: float | None = None) -> None:

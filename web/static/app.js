@@ -439,6 +439,7 @@ function render() {
     if (car.fault) banner("Fault: car stopped", car.fault, "fault");
     else if (other) banner("Another pilot holds control", "You are watching. Stop still works.", "watch");
     else if (latched) banner("Stopped: let go of the controls to drive again", "The car holds the throttle at neutral until your keys, joystick or gamepad are back at rest.", "latched");
+    else if (t.lap?.wrong_way === true) banner("Wrong way", "The car is going against the track's direction: turn it round. Laps driven backwards do not count.", "wrongway");
     else banner(null);
   }
 
@@ -548,12 +549,14 @@ function laps(up, t) {
   const card = $("lap-card");
   card.hidden = !up;
   if (!up) return;
-  const lap = t.lap && typeof t.lap === "object" ? t.lap : null; // {count, current_s, last_s, best_s}
+  const lap = t.lap && typeof t.lap === "object" ? t.lap : null; // {count, current_s, last_s, best_s[, wrong_way]}
   const count = lap?.count ?? 0;
   setText("lap-count", lap ? `${plural(count, "lap")} done` : "");
   setText("lap-current-label", `Lap ${count + 1}`);
   const running = typeof lap?.current_s === "number";
   lapValue(running ? lapTime(lap.current_s) : "not started", !running);
+  const wrong = lap?.wrong_way === true; // the simulator's warning: a real car cannot tell
+  $("lap-wrong-way").hidden = !wrong;
   let times;
   if (lap && typeof lap.best_s === "number") times = `Best ${lapTime(lap.best_s)} · last ${lapTime(lap.last_s)}`;
   else if (car.sim) times = lap?.current_s != null ? "The clock stops when the car crosses the start line." : "The clock starts when the car crosses the start line.";
