@@ -303,6 +303,34 @@ async def test_scoring_with_a_model_draws_its_curve_and_agrees_with_rolle_score(
         await expect(page.locator(".rv-mse")).to_have_text(f"{cli['mse']:.4f}")
 
 
+async def test_after_a_trimmed_start_a_scored_moment_opens_at_the_time_it_names(
+    start_daemon, browser, model_file
+):
+    def trimmed(root):
+        run = write_road_run(root, FRAMES, seed=5, run_id="road")
+        data = json.loads((run.path / "run.json").read_text())
+        (run.path / "run.json").write_text(json.dumps({**data, "excluded": [[0, 99]]}))
+
+    async with run_view(start_daemon, browser, make_run=trimmed, models=[model_file]) as (
+        _d,
+        page,
+    ):
+        await page.locator(".rv-model").select_option("quarter.onnx")
+        await page.get_by_role("button", name="Score the model against this run").click()
+        moments = page.locator(".rv-moments button")
+        await expect(moments.first).to_be_visible(timeout=120_000)  # see the test above
+        for k in range(min(3, await moments.count())):
+            words = (await moments.nth(k).inner_text()).split()  # frame N · 12.3 s · ...
+            frame, said = int(words[1]), float(words[3])
+            await moments.nth(k).click()
+            assert (await state(page))["cursor"] == str(frame)
+            # The view's own readout: frame N · 12.34 s / 20.0 s
+            where = (await page.locator(".rv-where").inner_text()).split()
+            assert int(where[1]) == frame
+            assert float(where[3]) == pytest.approx(said, abs=0.051), (where, words)
+            assert float(where[3]) >= 5.0  # after the trimmed 100 frames (5 s at 20 fps)
+
+
 async def test_modes_show_as_bands_and_the_runs_panel_shows_the_takeover_share(
     start_daemon, browser
 ):

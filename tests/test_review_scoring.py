@@ -139,6 +139,15 @@ def test_the_moments_of_most_disagreement_come_first_and_lie_apart(tmp_path, mod
     assert 3 <= len(moments) <= 10  # a 10 s run holds at most 5 moments 2 s apart
 
 
+def test_moment_times_count_from_the_runs_start_after_a_trimmed_start(tmp_path, models):
+    run_dir = spiky_run(tmp_path, modes={i: "autonomous" for i in range(10, 20)})
+    exclude(run_dir, [[0, 9]])  # the first kept frame that counts is frame 20, at 1.0 s
+    moments = score_run_dir(run_dir, models[0.0])["disagreements"]
+    assert moments[0]["frame"] == 50 and moments[0]["t"] == 2.5  # 50 / 20 fps
+    assert moments[1]["frame"] == 120 and moments[1]["t"] == 6.0
+    assert all(m["t"] == pytest.approx(m["frame"] / 20) for m in moments)
+
+
 def test_an_excluded_moment_is_not_listed(tmp_path, models):
     run_dir = spiky_run(tmp_path)
     exclude(run_dir, [[45, 55]])

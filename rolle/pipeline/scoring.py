@@ -112,15 +112,19 @@ def errors(human: np.ndarray, predicted: np.ndarray) -> tuple[float | None, floa
 def disagreements(
     samples: Sequence[Sample],
     predicted: np.ndarray,
+    t0: float,
     n: int = DISAGREEMENTS,
     apart_s: float = APART_S,
 ) -> list[dict]:
-    """The n frames where model and human differ most, each at least apart_s from the others."""
+    """The n frames where model and human differ most, each at least apart_s from the others.
+
+    Each moment's `t` is seconds from `t0`, the run's first frame: the samples may start
+    later (a trimmed start, autonomous frames), and the page shows a frame's time from there.
+    """
     if not samples:
         return []
     human = np.array([s.steering for s in samples])
     gap = np.abs(predicted.astype(np.float64) - human)
-    t0 = samples[0].timestamp
     picked: list[int] = []
     for i in np.argsort(-gap, kind="stable"):
         if len(picked) == n:
@@ -186,7 +190,9 @@ def score_run_dir(
             "excluded": [list(r) for r in ranges],
             "frame": [s.frame for s in samples],
             "predicted": [round(float(v), 6) for v in predicted],
-            "disagreements": disagreements(kept, predicted[mask]),
+            "disagreements": disagreements(
+                kept, predicted[mask], samples[0].timestamp if samples else 0.0
+            ),
         }
 
 
