@@ -21,6 +21,7 @@ from pathlib import Path
 
 import cv2
 
+from rolle import accesstoken, configsearch
 from rolle import config as config_mod
 from rolle.car import BusFault, Car
 from rolle.car.runs import Runs
@@ -55,12 +56,14 @@ class Daemon:
         data_dir: Path | None = None,
         config_path: Path | None = None,
     ):
+        """`config_path` is the file the page's Save writes (None: Save is refused);
+        `rolle serve` passes the one it read, else the per-user config (configsearch)."""
         self.cfg = cfg
         self.hw = hw
         self.sim = hw.sim
         self.token = token or cfg.server.token or secrets.token_urlsafe(16)
         self.data_dir = Path(data_dir) if data_dir else cfg.record.resolved_data_dir()
-        config_file = Path(config_path) if config_path else self.data_dir / "rolle.toml"
+        config_file = Path(config_path) if config_path else None
         self.frames: Latest[Frame] = Latest()
         self.models = ModelStore.from_config(cfg, self.data_dir)
         self.car = Car(
@@ -266,7 +269,9 @@ def _install_signals(daemon: Daemon) -> None:
         loop.add_signal_handler(sig, daemon.request_stop)
 
 
-async def _main(daemon: Daemon) -> int:
+async def _main(daemon: Daemon, notes: list[str]) -> int:
+    """Runs the daemon; once it listens, prints the ready line, then `notes` (the config
+    file, the token), after it so that the first line stays the ready line."""
     _install_signals(daemon)
     started: asyncio.Future = asyncio.get_running_loop().create_future()
 
@@ -279,6 +284,8 @@ async def _main(daemon: Daemon) -> int:
             print(
                 f"  from another device: http://{name}.local:{d.port}/?token={d.token}", flush=True
             )
+        for note in notes:
+            print(f"  {note}", flush=True)
 
     task = asyncio.create_task(announce())
     try:
@@ -287,8 +294,9 @@ async def _main(daemon: Daemon) -> int:
         task.cancel()
 
 
-def load_serve_config(args) -> Config:
-    cfg = config_mod.load(args.config)
+def load_serve_config(args, path: Path | None = None) -> Config:
+    """The config file `path` (None: the built-in defaults) with the command line's changes."""
+    cfg = config_mod.load(path)
     server = {}
     if args.host:
         server["host"] = args.host
@@ -321,7 +329,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--config",
         metavar="FILE",
         help="rolle.toml to run with; rolle.example.toml in the repository explains every "
-        "key (default: the built-in config, which is the simulator)",
+        f"key (default: ${configsearch.ENV}, else ~/.config/rolle/rolle.toml if it exists, "
+        "else the built-in config, which is the simulator)",
     )
     p.add_argument(
         "--sim",
@@ -338,10 +347,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         help="TCP port of the page; 0 picks a free one (default: server.port, 8080)",
     )
-    p.add_argument(
+    token = p.add_mutually_exclusive_group()
+    token.add_argument(
         "--token",
-        help="the page's access token (default: server.token, else $ROLLE_TOKEN, "
-        "else a new one each start)",
+        help="the page's access token (default: $ROLLE_TOKEN, else server.token, else the "
+        "one kept in the data dir's token file, made at the first start)",
+    )
+    token.add_argument(
+        "--new-token",
+        action="store_true",
+        help="make a new access token and keep it in place of the old one: old bookmarks "
+        "and links stop working (default: off, keep the token)",
     )
     p.add_argument(
         "--data-dir",
@@ -380,8 +396,14 @@ def serve_command(args) -> int:
         level=getattr(logging, getattr(args, "log_level", "info").upper()),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
-    cfg = load_serve_config(args)
-    log.debug("config %s, data dir %s", args.config or "built-in", cfg.record.resolved_data_dir())
+    found = configsearch.find(args.config)
+    cfg = load_serve_config(args, found.path)
+    if args.new_token and cfg.server.token:
+        raise UserError(
+            "--new-token replaces the kept token, but this one is fixed ($ROLLE_TOKEN or "
+            "server.token): unset it, or change it there"
+        )
+    log.debug("config %s, data dir %s", found.path or "built-in", cfg.record.resolved_data_dir())
     if args.model and not Path(args.model).is_file():
         raise UserError(f"model file {args.model} does not exist")
     option = "--port" if args.port is not None else "--port (or server.port)"
@@ -400,10 +422,28 @@ def serve_command(args) -> int:
             f"the data dir {data_dir} is not writable ({exc.strerror or exc}): choose another "
             "with --data-dir or record.data_dir"
         ) from None
+    notes = [found.describe()]
+    if older := configsearch.older_save(found, data_dir):
+        notes.append(older)
+    token = cfg.server.token
+    if not token:
+        path = accesstoken.token_file(data_dir)
+        try:
+            token, made = accesstoken.kept(data_dir, new=args.new_token)
+        except OSError as exc:
+            raise UserError(
+                f"cannot keep the access token in {path}: {exc.strerror or exc} "
+                "(--token or server.token give one instead)"
+            ) from None
+        notes.append(
+            f"access token: a new one, kept in {path} for the next starts"
+            if made
+            else f"access token: the one kept in {path} (--new-token replaces it)"
+        )
     hw = build(cfg, track=cfg.sim.track or None)
-    daemon = Daemon(cfg, hw, config_path=args.config)
+    daemon = Daemon(cfg, hw, token=token, config_path=found.save_to)
     try:
-        return asyncio.run(_main(daemon))
+        return asyncio.run(_main(daemon, notes))
     except BaseException as exc:
         cause = _first(exc, (BusFault, UserError))
         if isinstance(cause, BusFault):

@@ -24,20 +24,32 @@ from rolle.hw.fakebus import FakeBus
 TOKEN = "test-token-0123456789"
 
 _WORLDS: str | None = None
+_HOME: str | None = None
 
 
 def pytest_configure(config):
     """Built worlds go to a folder of this session's (and its subprocesses'), never the
-    user's ~/.cache; tests of the cache itself point it elsewhere."""
-    global _WORLDS
+    user's ~/.cache; tests of the cache itself point it elsewhere.
+
+    So do the per-user config and data directories: a `rolle serve` that a test starts
+    without --config or --data-dir must not read the user's rolle.toml, nor read or
+    replace the token their own daemon keeps; the user's ROLLE_CONFIG and ROLLE_TOKEN do
+    not reach the tests either."""
+    global _WORLDS, _HOME
     if "ROLLE_WORLD_CACHE" not in os.environ:
         _WORLDS = tempfile.mkdtemp(prefix="rolle-test-worlds-")
         os.environ["ROLLE_WORLD_CACHE"] = _WORLDS
+    _HOME = tempfile.mkdtemp(prefix="rolle-test-home-")
+    os.environ["XDG_CONFIG_HOME"] = os.path.join(_HOME, "config")
+    os.environ["XDG_DATA_HOME"] = os.path.join(_HOME, "data")
+    for name in ("ROLLE_CONFIG", "ROLLE_TOKEN"):
+        os.environ.pop(name, None)
 
 
 def pytest_unconfigure(config):
-    if _WORLDS is not None:
-        shutil.rmtree(_WORLDS, ignore_errors=True)
+    for folder in (_WORLDS, _HOME):
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
 
 
 def daemon_config(tmp_path: Path, **sections) -> Config:
@@ -114,7 +126,8 @@ async def next_json(ws, type_: str | None = None, timeout: float = 3.0) -> dict:
 @contextlib.asynccontextmanager
 async def running(cfg: Config, bus: FakeBus | None = None, **build_kwargs):
     hw = build(cfg, bus=bus, **build_kwargs)
-    daemon = Daemon(cfg, hw)
+    # The page's Save writes beside the test's runs, never a user's config.
+    daemon = Daemon(cfg, hw, config_path=cfg.record.resolved_data_dir() / "rolle.toml")
     started = asyncio.get_running_loop().create_future()
     task = asyncio.create_task(daemon.run(started), name="daemon")
     done, _ = await asyncio.wait({started, task}, timeout=20, return_when=asyncio.FIRST_COMPLETED)
