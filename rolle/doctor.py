@@ -5,6 +5,11 @@ driving), `warn` (it drives, but something is off) or `skip` (could not be
 checked because an earlier check failed). The exit code is 1 when any check
 failed. The hardware is reached only through the injected openers, so tests run
 the same checks against FakeBus, fake cameras and injected faults.
+
+It reads the config `rolle serve` would read (rolle/configsearch.py). In the simulator
+(hw.backend = "sim", the built-in config) a daemon already running is no problem: it
+holds no hardware, so the doctor says so and checks on beside it; on the real car the
+running service holds the camera and the PCA9685, and the doctor asks to stop it.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import argparse
 import errno
 import glob
+import json
 import os
 import queue
 import shutil
@@ -21,13 +27,15 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
+import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
+from rolle import accesstoken, configsearch, hardware, ports
 from rolle import config as config_mod
-from rolle import hardware
 from rolle.config import Config
 from rolle.errors import UserError
 from rolle.hw import pca9685 as chip
@@ -140,16 +148,57 @@ def default_port_in_use(host: str, port: int) -> bool:
         return False
 
 
+@dataclass(frozen=True)
+class Listener:
+    """What listens on the daemon's port."""
+
+    rolle: bool  # a RollE daemon: it answered as one, or its process is `rolle`
+    sim: bool | None  # it runs the simulator (None: it would not say)
+    who: str | None  # the process, as rolle.ports.holder names it
+
+
+def default_listener(cfg: Config) -> Listener:
+    """Asks the daemon on the port for its status, with the token `rolle serve` would
+    use (the fixed one, else the one kept in the data dir); a wrong token still tells a
+    RollE daemon by its answer."""
+    host, port = cfg.server.host, cfg.server.port
+    target = "127.0.0.1" if host in ("0.0.0.0", "", "::") else host
+    who = ports.holder(port)
+    token = (
+        cfg.server.token
+        or os.environ.get("ROLLE_TOKEN")
+        or accesstoken.peek(cfg.record.resolved_data_dir())
+    )
+    request = urllib.request.Request(f"http://{target}:{port}/api/status")
+    if token:
+        request.add_header("Authorization", f"Bearer {token}")
+    rolle = who is not None and "rolle" in who
+    try:
+        with urllib.request.urlopen(request, timeout=2.0) as r:
+            sim = json.loads(r.read(65536)).get("sim")
+            return Listener(True, sim if isinstance(sim, bool) else None, who)
+    except urllib.error.HTTPError as exc:
+        try:
+            rolle = rolle or json.loads(exc.read(4096)).get("code") == "unauthorized"
+        except (ValueError, AttributeError):
+            pass
+    except (OSError, ValueError):
+        pass
+    return Listener(rolle, None, who)
+
+
 # -- the checks --
 
 
-def check_config(report: Report, path: str | None) -> Config | None:
+def check_config(report: Report, found: configsearch.Found | None) -> Config | None:
+    if found is None:
+        return None
     try:
-        cfg = config_mod.load(path)
+        cfg = config_mod.load(found.path)
     except UserError as exc:
         report.fail("config", str(exc))
         return None
-    where = path or "the built-in config"
+    where = str(found.path) if found.path else "the built-in config"
     c = cfg.camera
     if cfg.hw.backend == "pi":
         report.ok(
@@ -461,16 +510,55 @@ def check_data_dir(report: Report, cfg: Config) -> bool:
     return True
 
 
-def check_port(report: Report, cfg: Config, port_in_use: Callable[[str, int], bool]) -> bool:
+def check_port(
+    report: Report,
+    cfg: Config,
+    port_in_use: Callable[[str, int], bool],
+    listener: Callable[[Config], Listener] = default_listener,
+) -> bool:
+    """The daemon's port; False when the daemon that holds it holds the car's camera too."""
     host, port = cfg.server.host, cfg.server.port
-    if port_in_use(host, port):
+    if not port_in_use(host, port):
+        report.ok("server", f"port {port} is free")
+        return True
+    held = listener(cfg)
+    by = f" ({held.who})" if held.who else ""
+    sim_here = cfg.hw.backend == "sim"
+    if held.rolle and (held.sim or (held.sim is None and sim_here)):
+        simulator = f"the RollE simulator runs on port {port}{by}"
+        if sim_here:
+            report.ok(
+                "server",
+                f"{simulator}: it holds no hardware, so the checks go on beside it "
+                "(a second rolle serve needs --port 0)",
+            )
+        else:
+            report.fail(
+                "server",
+                f"{simulator}, and this car's daemon needs the port: stop the simulator "
+                "(Ctrl+C where it runs) or set another server.port",
+            )
+        return True
+    if held.rolle and not sim_here:
         report.fail(
             "server",
-            f"port {port} is in use: is the rolle service running? It holds the camera and the "
-            "PCA9685; stop it while checking: sudo systemctl stop rolle",
+            f"port {port} is in use: is the rolle service running{by}? It holds the camera "
+            "and the PCA9685; stop it while checking: sudo systemctl stop rolle",
         )
         return False
-    report.ok("server", f"port {port} is free")
+    if held.rolle:  # a real car's daemon, while the simulator is being checked
+        report.warn(
+            "server",
+            f"a RollE car daemon runs on port {port}{by}: this checks the simulator's config; "
+            "to check the car, pass its config: rolle doctor --config ~/rolle.toml",
+        )
+        return False
+    who = held.who or "another program"
+    report.fail(
+        "server",
+        f"port {port} is in use by {who}, so rolle serve cannot listen there: stop it, or "
+        "choose another port (rolle serve --port 0 picks a free one; server.port in the config)",
+    )
     return True
 
 
@@ -515,19 +603,30 @@ def run_doctor(
     clock: Callable[[], float] = time.time,
     ntp_synced: Callable[[], bool | None] = default_ntp_synced,
     port_in_use: Callable[[str, int], bool] = default_port_in_use,
+    listener: Callable[[Config], Listener] = default_listener,
     throttled: Callable[[], int | None] = default_throttled,
     camera_seconds: float = 1.5,
     out: TextIO = sys.stdout,
+    environ: dict | None = None,
 ) -> int:
-    """Runs every check and prints one line each; returns 0 when nothing failed, else 1."""
+    """Runs every check and prints one line each; returns 0 when nothing failed, else 1.
+    `config_path` None: the config `rolle serve` would find (configsearch)."""
     report = Report(out)
-    out.write(f"rolle doctor: checking {config_path or 'the built-in config'}\n")
-    cfg = check_config(report, config_path)
+    try:
+        found = configsearch.find(config_path, os.environ if environ is None else environ)
+    except UserError as exc:
+        found = None
+        out.write(f"rolle doctor: checking {config_path or 'the config'}\n")
+        report.fail("config", str(exc))
+    else:
+        where = f"{found.path} ({found.origin})" if found.path else "the built-in config"
+        out.write(f"rolle doctor: checking {where}\n")
+    cfg = check_config(report, found)
     if cfg is None:
         for name in ("i2c", "pca9685", "camera", "model"):
             report.skip(name, "needs a valid config")
     else:
-        port_free = check_port(report, cfg, port_in_use)
+        port_free = check_port(report, cfg, port_in_use, listener)
         bus = check_bus(report, cfg, open_bus)
         try:
             if bus is None:
@@ -560,8 +659,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
         metavar="FILE",
-        help="the config to check, e.g. ~/rolle.toml on the car (default: the built-in "
-        "config, which checks the simulator)",
+        help="the config to check, e.g. ~/rolle.toml on the car (default: the one rolle "
+        "serve reads: $ROLLE_CONFIG, else ~/.config/rolle/rolle.toml if it exists, else the "
+        "built-in config, which checks the simulator)",
     )
 
 

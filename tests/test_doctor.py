@@ -55,9 +55,10 @@ def run(path, **inject):
     inject.setdefault("open_bus", lambda cfg: FakeBus(addresses=(cfg.hw.pca9685_address,)))
     inject.setdefault("ntp_synced", lambda: True)
     inject.setdefault("port_in_use", lambda host, port: False)
+    inject.setdefault("listener", lambda cfg: doctor.Listener(False, None, None))
     inject.setdefault("throttled", lambda: 0)
     inject.setdefault("camera_seconds", 0.5)
-    code = doctor.run_doctor(str(path), out=out, **inject)
+    code = doctor.run_doctor(None if path is None else str(path), out=out, **inject)
     lines = {}
     for line in out.getvalue().splitlines():
         parts = line.split()
@@ -318,10 +319,122 @@ def test_clock_without_network_time_is_a_warning_only(tmp_path):
     assert status(lines, "clock") == "warn" and "not synchronised" in lines["clock"]
 
 
-def test_running_service_is_named_and_its_camera_left_alone(tmp_path):
-    code, lines, _ = run(write_config(tmp_path), port_in_use=lambda host, port: True)
+def test_running_service_is_named_and_its_camera_left_alone(tmp_path, picamera2):  # noqa: F811
+    # On the car (a simulator's config once stood here: in the simulator this is no problem).
+    service = doctor.Listener(True, False, "pid 812 (rolle-venv/bin/rolle serve --config ...)")
+    code, lines, _ = run(
+        write_config(tmp_path, **pi_sections()),
+        port_in_use=lambda host, port: True,
+        listener=lambda cfg: service,
+    )
     assert code == 1
-    assert "sudo systemctl stop rolle" in lines["server"]
+    assert "sudo systemctl stop rolle" in lines["server"] and "pid 812" in lines["server"]
+    assert status(lines, "camera") == "skip"
+
+
+# -- a laptop with the simulator running --
+
+RUNNING_SIM = doctor.Listener(True, True, "pid 4242 (python3 -m rolle serve)")
+
+
+@pytest.mark.parametrize(
+    "listener",
+    [RUNNING_SIM, doctor.Listener(True, None, None)],
+    ids=["it-says-simulator", "it-does-not-say"],
+)
+def test_in_the_simulator_a_running_rolle_daemon_is_no_problem_and_the_camera_is_checked(
+    tmp_path, listener
+):
+    code, lines, text = run(
+        write_config(tmp_path), port_in_use=lambda host, port: True, listener=lambda c: listener
+    )
+    assert code == 0, text
+    assert status(lines, "server") == "ok"
+    assert "the RollE simulator runs on port 0" in lines["server"]
+    assert "holds no hardware" in lines["server"] and "--port 0" in lines["server"]
+    assert status(lines, "camera") == "ok"
+    assert "systemctl" not in text and text.rstrip().endswith("all checks passed.")
+
+
+def test_in_the_simulator_another_program_on_the_port_is_named_with_advice_for_a_laptop(tmp_path):
+    other = doctor.Listener(False, None, "pid 77 (python3 -m http.server 8080)")
+    code, lines, text = run(
+        write_config(tmp_path), port_in_use=lambda host, port: True, listener=lambda c: other
+    )
+    assert code == 1 and status(lines, "server") == "FAIL"
+    assert "in use by pid 77 (python3 -m http.server 8080)" in lines["server"]
+    assert "--port 0" in lines["server"] and "systemctl" not in text
+    assert status(lines, "camera") == "ok"  # the simulated camera is this process's own
+
+
+def test_checking_the_car_while_the_simulator_runs_asks_to_stop_the_simulator(
+    tmp_path,
+    picamera2,  # noqa: F811
+):
+    code, lines, text = run(
+        write_config(tmp_path, **pi_sections()),
+        port_in_use=lambda host, port: True,
+        listener=lambda c: RUNNING_SIM,
+    )
+    assert code == 1 and status(lines, "server") == "FAIL"
+    assert "the RollE simulator runs on port 0 (pid 4242" in lines["server"]
+    assert "Ctrl+C" in lines["server"] and "systemctl" not in text
+    assert status(lines, "camera") == "ok"
+
+
+def test_the_simulators_config_checked_beside_a_running_car_daemon_points_at_the_cars_config(
+    tmp_path,
+):
+    car = doctor.Listener(True, False, None)
+    code, lines, _ = run(
+        write_config(tmp_path), port_in_use=lambda host, port: True, listener=lambda c: car
+    )
+    assert status(lines, "server") == "warn"
+    assert "rolle doctor --config ~/rolle.toml" in lines["server"]
+    assert status(lines, "camera") == "skip"
+
+
+async def test_a_running_simulator_daemon_is_recognised_by_asking_it(start_daemon, tmp_path):
+    import asyncio
+
+    from conftest import TOKEN
+
+    async with start_daemon() as d:
+        cfg = config.Config().replace(server={"host": "127.0.0.1", "port": d.daemon.port})
+        named = await asyncio.to_thread(
+            doctor.default_listener, cfg.replace(server={"token": TOKEN})
+        )
+        assert named.rolle and named.sim is True
+        assert named.who.startswith(f"pid {os.getpid()} (")  # this test's process holds it
+        # Without the right token it still answers as RollE, though it does not say more.
+        unnamed = await asyncio.to_thread(
+            doctor.default_listener, cfg.replace(server={"token": "not-the-token"})
+        )
+        assert unnamed.rolle and unnamed.sim is None
+        path = write_config(
+            tmp_path, server={"port": d.daemon.port, "token": TOKEN}, camera={"source": "sim"}
+        )
+        code, lines, text = await asyncio.to_thread(
+            run,
+            path,
+            port_in_use=doctor.default_port_in_use,
+            listener=doctor.default_listener,
+        )
+    assert code == 0, text
+    assert f"the RollE simulator runs on port {d.daemon.port}" in lines["server"]
+
+
+def test_with_no_config_named_the_doctor_checks_the_one_rolle_serve_reads(tmp_path):
+    user = tmp_path / "xdg" / "rolle" / "rolle.toml"
+    user.parent.mkdir(parents=True)
+    user.write_text(write_config(tmp_path).read_text())
+    code, lines, text = run(None, environ={"XDG_CONFIG_HOME": str(tmp_path / "xdg")})
+    assert text.splitlines()[0] == f"rolle doctor: checking {user} (the per-user config)"
+    assert code == 0, text
+    code, lines, text = run(None, environ={"XDG_CONFIG_HOME": str(tmp_path / "none")})
+    assert text.splitlines()[0] == "rolle doctor: checking the built-in config"
+    code, lines, text = run(None, environ={"ROLLE_CONFIG": str(tmp_path / "nosuch.toml")})
+    assert code == 1 and "(from $ROLLE_CONFIG) does not exist" in lines["config"]
     assert status(lines, "camera") == "skip"
 
 
