@@ -14,8 +14,9 @@ import logging
 import os
 import secrets
 import stat
-import tempfile
 from pathlib import Path
+
+from rolle import atomicfile
 
 log = logging.getLogger("rolle.token")
 FILE = "token"
@@ -64,17 +65,4 @@ def peek(data_dir: Path) -> str | None:
 
 def _write(path: Path, token: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    # mkstemp creates the file 0600 whatever the umask; the rename replaces the old one whole.
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="ascii") as f:
-            f.write(token + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomicfile.replace_text(path, token + "\n", encoding="ascii")  # created 0600
