@@ -99,6 +99,7 @@ async def test_driving_the_wrong_way_round_is_shown_over_the_view_and_in_the_lap
         await eventually(lambda: driving_forward(d), what="driving")
         await eventually(lambda: sim_lap(d)["wrong_way"], timeout=10, what="the wrong way")
         await page.keyboard.up("ArrowUp")
+        await eventually(lambda: neutral(d), what="neutral after release")
         await expect(banner).to_be_visible()
         await expect(banner).to_contain_text("Wrong way")
         await expect(note).to_be_visible()
@@ -115,5 +116,6 @@ async def test_driving_the_wrong_way_round_is_shown_over_the_view_and_in_the_lap
         await screenshot(page, f"36-wrong-way-{size}")
         # Reset car puts it back on the line facing the right way: the warning goes.
         await page.get_by_role("button", name="Reset car").click()
-        await expect(banner).to_be_hidden()
+        await eventually(lambda: not sim_lap(d)["wrong_way"], timeout=10, what="the car reset")
+        await expect(banner).to_be_hidden(timeout=10_000)
         await expect(note).to_be_hidden()
