@@ -42,7 +42,8 @@ def pytest_configure(config):
     The per-user folders are this session's too (XDG_DATA_HOME, XDG_CONFIG_HOME): a test
     that reads a default (the data folder, its token, a config file found by search) never
     sees, or touches, those of a daemon the user left running (the README's first command).
-    Tests that start `rolle serve` pass `--port 0` for the same reason."""
+    Tests that start `rolle serve` pass `--port 0` for the same reason, and the user's
+    ROLLE_CONFIG and ROLLE_TOKEN do not reach the tests either."""
     global _WORLDS, _HOMES
     if "ROLLE_WORLD_CACHE" not in os.environ:
         _WORLDS = tempfile.mkdtemp(prefix="rolle-test-worlds-")
@@ -50,6 +51,8 @@ def pytest_configure(config):
     _HOMES = tempfile.mkdtemp(prefix="rolle-test-home-")
     for name in ("XDG_DATA_HOME", "XDG_CONFIG_HOME"):
         os.environ[name] = os.path.join(_HOMES, name.lower())
+    for name in ("ROLLE_CONFIG", "ROLLE_TOKEN"):
+        os.environ.pop(name, None)
 
 
 def pytest_unconfigure(config):
@@ -180,7 +183,8 @@ async def next_json(ws, type_: str | None = None, timeout: float = 3.0) -> dict:
 @contextlib.asynccontextmanager
 async def running(cfg: Config, bus: FakeBus | None = None, **build_kwargs):
     hw = build(cfg, bus=bus, **build_kwargs)
-    daemon = Daemon(cfg, hw)
+    # The page's Save writes beside the test's runs, never a user's config.
+    daemon = Daemon(cfg, hw, config_path=cfg.record.resolved_data_dir() / "rolle.toml")
     started = asyncio.get_running_loop().create_future()
     task = asyncio.create_task(daemon.run(started), name="daemon")
     done, _ = await asyncio.wait({started, task}, timeout=20, return_when=asyncio.FIRST_COMPLETED)

@@ -38,6 +38,7 @@ class Result:
     max_lateral_accel_m_s2: float = 0.0
     lap_times_s: list[float] = field(default_factory=list)
     best_lap_s: float | None = None
+    wrong_way_s: float = 0.0  # seconds the car went against the track (laps.py)
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -59,6 +60,7 @@ class Result:
             max_lateral_accel_m_s2=round(stats.max_lateral_accel, 3),
             lap_times_s=laps,
             best_lap_s=min(laps) if laps else None,
+            wrong_way_s=round(sim.laps_timer.wrong_way_s, 3),
         )
 
 
