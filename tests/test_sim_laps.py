@@ -145,7 +145,7 @@ def test_laps_driven_backwards_never_count_and_the_lap_running_goes_on():
 
 def test_a_simulated_car_driving_backwards_warns_and_eval_counts_no_lap():
     from rolle.sim.loop import LoopStats
-    from rolle.sim.scoring import result_of
+    from rolle.sim.scoring import Result
 
     cfg = Config().replace(sim={"physics": "kinematic", "latency": False})
     sim, throttle = _sim(cfg, reset_off_path=True)  # as eval runs it
@@ -157,7 +157,8 @@ def test_a_simulated_car_driving_backwards_warns_and_eval_counts_no_lap():
     lap = sim.state()["lap"]
     assert lap["wrong_way"] and lap["count"] == 0 and lap["current_s"] is None
     assert sim.state()["laps"] == 0
-    result = result_of(sim, "backwards", LoopStats(seconds=steps * 0.005))
+    stats = LoopStats(seconds=steps * 0.005)
+    result = Result.of(sim, stats, "backwards", stats.seconds)
     assert result.laps == 0 and result.lap_times_s == [] and result.best_lap_s is None
     assert result.interventions == 0
     assert result.wrong_way_s == pytest.approx(steps * 0.005, abs=1.0)  # all but the first metre
