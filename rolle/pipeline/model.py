@@ -8,8 +8,10 @@ stop the car instead of steering with garbage.
 
 A model is code: a small file can ask onnxruntime for gigabytes or loop for ever.
 `validate_isolated` therefore runs `validate_model` in a separate process, with an
-address-space limit, a CPU limit and a wall clock, and kills it on expiry; only a
-model that passed there is ever loaded into the daemon.
+address-space limit, a CPU limit and a wall clock, and kills it on expiry. The daemon
+never loads a model into its own process at all: it drives, validates and scores in
+sandbox processes (`rolle.sandbox`), which use the pieces below. The CLI commands
+(`rolle eval`, `rolle score`, `rolle train`) load the user's own file here, in process.
 """
 
 from __future__ import annotations
@@ -147,12 +149,18 @@ class SteeringModel:
 
 
 def validate_model(path: str | os.PathLike, threads: int = 1) -> SteeringModel:
-    """Load a model and prove it can drive: shapes fit and a zero frame gives finite steering."""
+    """Load a model and prove it can drive: shapes fit, and the all-zero input and the
+    camera-like frames of `rolle.pipeline.validation_frames` each give finite steering."""
+    from rolle.pipeline.validation_frames import camera_like
+
     model = SteeringModel(path, threads=threads)
-    zero = np.zeros((1, *INPUT_SHAPE), np.float32)
-    y = model._run(zero)
-    if not math.isfinite(float(y[0])):
-        raise ModelError(f"{model.name} answers {float(y[0])} for a blank frame")
+    crop = model.trained_preprocess or PreprocessConfig()
+    inputs = [("blank", np.zeros(INPUT_SHAPE, np.float32))]
+    inputs += [(label, preprocess(frame, crop)) for label, frame in camera_like()]
+    for label, x in inputs:
+        y = float(model._run(x[None])[0])
+        if not math.isfinite(y):
+            raise ModelError(f"{model.name} answers {y} for a {label} frame")
     return model
 
 
@@ -218,20 +226,28 @@ def _address_space_mb(field: str = "VmSize") -> int | None:
     return None
 
 
-def _validate_here(path: str, memory_mb: int, timeout_s: float, threads: int) -> None:
-    """The validator process, its imports done: the model gets `memory_mb` of address space
-    on top of what the process already holds, and `timeout_s` of wall clock (SIGALRM's
-    default action ends the process). One JSON line on stdout."""
+def limit_address_space(memory_mb: int) -> int:
+    """Let this process map at most `memory_mb` MB more than it holds now (RLIMIT_AS);
+    an outer limit (a container, ulimit -v) stays. Returns the address space held now, MB."""
     import resource
 
     base_mb = _address_space_mb() or 0
     limit = (base_mb + memory_mb) << 20
     _soft, hard = resource.getrlimit(resource.RLIMIT_AS)
-    if hard != resource.RLIM_INFINITY:  # an outer limit (a container, ulimit -v) stays
+    if hard != resource.RLIM_INFINITY:
         limit = min(limit, hard)
     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    return base_mb
+
+
+def validation_report(
+    path: str, base_mb: int, timeout_s: float, threads: int
+) -> tuple[dict, SteeringModel | None]:
+    """Validate in this process, which ends (SIGALRM) if it takes over `timeout_s` by the
+    clock: the report (the validator's JSON) and the model, or None if it failed."""
     signal.setitimer(signal.ITIMER_REAL, timeout_s)
     started = time.perf_counter()
+    model = None
     try:
         model = validate_model(path, threads=threads)
         result = {
@@ -240,16 +256,30 @@ def _validate_here(path: str, memory_mb: int, timeout_s: float, threads: int) ->
             "dynamic_batch": model.dynamic_batch,
             "metadata": model.metadata,
         }
-    except MemoryError:
-        result = {"ok": False, "memory": True, "error": "out of memory"}
-    except Exception as exc:  # ModelError, and whatever else onnxruntime raises
-        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        memory = any(w in text.lower() for w in _MEMORY_WORDS)
-        result = {"ok": False, "memory": memory, "error": text[:300]}
+    except Exception as exc:  # ModelError, MemoryError, whatever else onnxruntime raises
+        result = {"ok": False, **failure(exc)}
     signal.setitimer(signal.ITIMER_REAL, 0)
     result["seconds"] = round(time.perf_counter() - started, 3)
     peak = _address_space_mb("VmPeak")
     result["model_mb"] = None if peak is None else max(0, peak - base_mb)
+    return result, model
+
+
+def failure(exc: BaseException) -> dict:
+    """An exception as the validator and the sandbox report it: its first line, and
+    whether it reads like memory running out."""
+    if isinstance(exc, MemoryError):
+        return {"memory": True, "error": "out of memory"}
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return {"memory": any(w in text.lower() for w in _MEMORY_WORDS), "error": text[:300]}
+
+
+def _validate_here(path: str, memory_mb: int, timeout_s: float, threads: int) -> None:
+    """The validator process, its imports done: the model gets `memory_mb` of address space
+    on top of what the process already holds, and `timeout_s` of wall clock (SIGALRM's
+    default action ends the process). One JSON line on stdout."""
+    base_mb = limit_address_space(memory_mb)
+    result, _model = validation_report(path, base_mb, timeout_s, threads)
     sys.stdout.write(json.dumps(result) + "\n")
     sys.stdout.flush()
 
@@ -261,12 +291,17 @@ def validator_command(
     cpu_s = math.ceil(timeout_s + STARTUP_S)
     argv = [sys.executable, "-c", _VALIDATOR, str(path), str(int(memory_mb))]
     argv += [repr(float(timeout_s)), str(cpu_s), str(int(threads))]
+    return argv, child_environment(threads)
+
+
+def child_environment(threads: int) -> dict[str, str]:
+    """The environment of a process that runs a model (the validator, the sandbox)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("NOTIFY_", "WATCHDOG_"))}
     package_root = str(Path(__file__).resolve().parents[2])  # rolle importable from a checkout too
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [package_root, env.get("PYTHONPATH")]))
     env["MALLOC_ARENA_MAX"] = "2"  # glibc's per-thread arenas would eat the address space
     env["OMP_NUM_THREADS"] = env["OPENBLAS_NUM_THREADS"] = str(int(threads))
-    return argv, env
+    return env
 
 
 def validation_verdict(
