@@ -164,12 +164,28 @@ class AutopilotConfig:
     # frame; one that needs more is refused and never loaded by the daemon.
     validate_memory_mb: int = 256
     validate_timeout_s: float = 10.0
+    # A model always runs in a sandbox process of its own (inference, validation, scoring):
+    # it may use this much address space beyond the process's own imports (0: the same as
+    # validate_memory_mb), this much CPU time for one frame, and this long by the clock
+    # before the daemon kills the process and stops the car.
+    sandbox_memory_mb: int = 0
+    inference_cpu_s: float = 1.0
+    inference_timeout_s: float = 2.0
 
     def validate(self) -> None:
         _range("autopilot.throttle", self.throttle, -1.0, 1.0)
         _range("autopilot.threads", self.threads, 1, 8)
         _range("autopilot.validate_memory_mb", self.validate_memory_mb, 16, 16384)
         _range("autopilot.validate_timeout_s", self.validate_timeout_s, 1.0, 600.0)
+        if self.sandbox_memory_mb != 0:
+            _range("autopilot.sandbox_memory_mb", self.sandbox_memory_mb, 16, 16384)
+        _range("autopilot.inference_cpu_s", self.inference_cpu_s, 0.01, 60.0)
+        _range("autopilot.inference_timeout_s", self.inference_timeout_s, 0.05, 60.0)
+
+    @property
+    def sandbox_limit_mb(self) -> int:
+        """The sandbox's memory limit in force."""
+        return self.sandbox_memory_mb or self.validate_memory_mb
 
 
 @dataclass(frozen=True)

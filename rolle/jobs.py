@@ -55,6 +55,10 @@ class Job:
     def report(self, done: int, total: int) -> None:
         self.progress = 1.0 if total <= 0 else min(1.0, done / total)
 
+    def stopping(self) -> bool:
+        """The runner is closing (work that waits on something else should give up)."""
+        return self._stop.is_set()
+
     def gate(self) -> None:
         """Between two steps: wait while the job may not run; Cancelled when closing."""
         while not self._stop.is_set() and not self.may_run():

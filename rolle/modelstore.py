@@ -1,10 +1,12 @@
 """Steering models on disk: the shipped ones and the uploaded ones, and which is active.
 
-Every model is validated before the daemon loads it (uploads, activation, the model
-named at start): it is run once in a separate, killable process with memory and time
-limits (`rolle.pipeline.model.validate_isolated`), because a small ONNX file can ask for
-gigabytes or loop for ever. Only one validation runs at a time; another is refused as
-busy. A bad file never replaces the active model.
+Every model is validated before the daemon uses it, because a small ONNX file can ask
+for gigabytes or loop for ever: an upload is run in a separate, killable process with
+memory and time limits (`rolle.pipeline.model.validate_isolated`); an activation, and
+the model named at start, start the model's sandbox process (`rolle.sandbox`), which
+validates it the same way before it answers a frame. The daemon never loads a model
+into its own process: scoring runs one in a sandbox process too. Only one validation
+runs at a time; another is refused as busy. A bad file never replaces the active model.
 
 Uploads never shadow a shipped model: an upload named like one is refused, and a
 shipped model wins over an old upload of the same name left in the data dir.
@@ -15,6 +17,8 @@ failed or refused upload leaves nothing behind.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import dataclasses
 import os
 import re
 import shutil
@@ -22,9 +26,12 @@ import tempfile
 import threading
 from pathlib import Path
 
-from rolle.config import AutopilotConfig, Config
+from rolle.config import AutopilotConfig, Config, PreprocessConfig
 from rolle.errors import UserError
+from rolle.jobs import LOWEST_PRIORITY
+from rolle.pipeline.model import check_file
 from rolle.resources import DEFAULT_MODEL, builtin_models_dir
+from rolle.sandbox.client import Limits, SandboxedModel, ScoringModel
 from rolle.threads import OwnThread
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}\.onnx$")
@@ -66,17 +73,22 @@ class ModelStore:
         *,
         memory_mb: int = AutopilotConfig.validate_memory_mb,
         timeout_s: float = AutopilotConfig.validate_timeout_s,
+        sandbox: Limits | None = None,
     ) -> None:
         self.dir = Path(data_dir) / "models"
         self.builtin_dir = builtin_dir
         self.threads = threads
         self.memory_mb = memory_mb
         self.timeout_s = timeout_s
+        # What a model's sandbox process may use (driving, scoring).
+        self.sandbox = sandbox or Limits(
+            memory_mb=memory_mb, validate_timeout_s=timeout_s, threads=threads
+        )
         self.active: str | None = None
         self._validating = threading.Lock()
         self._validated: dict[tuple, dict] = {}  # file identity -> the validator's report
-        # Loading a validated model here, and copying uploads, wait in a thread of their own:
-        # never the default executor, which the camera and disk work share.
+        # Copying uploads waits in a thread of its own: never the default executor, which
+        # the camera and disk work share.
         self._executor = OwnThread("models")
         self._remove_stale_staging()
 
@@ -88,6 +100,7 @@ class ModelStore:
             threads=a.threads,
             memory_mb=a.validate_memory_mb,
             timeout_s=a.validate_timeout_s,
+            sandbox=Limits.from_config(a),
         )
 
     # -- which models there are --
@@ -141,33 +154,10 @@ class ModelStore:
         if not self._validating.acquire(blocking=False):
             raise ModelBusy("another model is being validated; try again when it is done")
 
-    def validate_sync(self, path: str | os.PathLike) -> dict:
-        """Validate in a child process, waiting in this thread (for `load` and scripts)."""
-        from rolle.pipeline.model import validate_isolated
-
-        path = Path(path)
-        key = self._known(path)
-        if key is None:
-            return self._validated[self._identity(path)]
-        self._claim()
-        try:
-            report = validate_isolated(
-                path, memory_mb=self.memory_mb, timeout_s=self.timeout_s, threads=self.threads
-            )
-        finally:
-            self._validating.release()
-        self._validated[key] = report
-        return report
-
     async def validate(self, path: str | os.PathLike) -> dict:
         """Validate in a child process without using a thread of this process: the event
         loop waits for it, kills it when its time is up, and carries on meanwhile."""
-        from rolle.pipeline.model import (
-            STARTUP_S,
-            check_file,
-            validation_verdict,
-            validator_command,
-        )
+        from rolle.pipeline.model import STARTUP_S, validation_verdict, validator_command
 
         path = Path(path)
         key = self._known(path)
@@ -216,25 +206,28 @@ class ModelStore:
             return ("missing", str(path))  # validation names the problem
         return None if key in self._validated else key
 
-    # -- loading into this process --
+    # -- a model's sandbox process --
 
-    def open(self, path: str | os.PathLike):
-        """Load a model that passed validation into this process (a SteeringModel)."""
-        from rolle.pipeline.model import SteeringModel
+    async def start(self, path: str | os.PathLike, crop: PreprocessConfig) -> SandboxedModel:
+        """A sandbox process for the autopilot, once the model has loaded and passed
+        validation there (it counts as this model's one validation at a time). ModelError
+        with one line when it does not fit, ModelBusy while another is validated."""
+        path = Path(path)
+        check_file(path)
+        self._claim()
+        try:
+            model = await SandboxedModel.start(path, self.sandbox, crop)
+        finally:
+            self._validating.release()
+        with contextlib.suppress(OSError):
+            self._validated[self._identity(path)] = model.report
+        return model
 
-        return SteeringModel(Path(path), threads=self.threads)
-
-    def load(self, path: str | os.PathLike):
-        """Validate a model file in a child process, then load it here; ModelError when it
-        does not fit. Blocks the calling thread while the child runs (at most its limits)."""
-        self.validate_sync(path)
-        return self.open(path)
-
-    async def load_async(self, path: str | os.PathLike):
-        """Validate in a child process (no thread), then load here in the models thread."""
-        await self.validate(path)
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._executor, self.open, path)
+    def scorer(self, path: str | os.PathLike, stopping=lambda: False) -> ScoringModel:
+        """A sandbox process for a scoring job (blocking: call it from the job's thread),
+        at the lowest CPU priority; use it as a context manager."""
+        limits = dataclasses.replace(self.sandbox, threads=1, nice=LOWEST_PRIORITY)
+        return ScoringModel(path, limits, stopping=stopping)
 
     # -- uploads --
 

@@ -376,9 +376,9 @@ async def run_score(request: web.Request) -> web.Response:
     run_dir = car.runs.path(run_id)
 
     def work(job) -> dict:
-        return scoring.score_run_dir(
-            run_dir, model_path, threads=1, progress=job.report, gate=job.gate
-        )
+        # The model runs in a sandbox process of its own, never in the daemon.
+        with car.models.scorer(model_path, stopping=job.stopping) as model:
+            return scoring.score_run_dir(run_dir, model, progress=job.report, gate=job.gate)
 
     try:
         job = request.app[JOBS].start("score", (run_id, name), work, may_run)

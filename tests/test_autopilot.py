@@ -85,15 +85,14 @@ async def test_model_steers_the_car_in_autonomous_mode(daemon, tmp_path):
 @pytest.mark.parametrize("failure", ["raises", "nan"])
 async def test_model_failure_triggers_failsafe(daemon, tmp_path, failure):
     async with driving_autonomously(daemon, tmp_path, steering=-0.5) as ws:
-        model = daemon.car.autopilot.model
+        model = daemon.car.autopilot.model  # the daemon's side of its sandbox process
 
-        def broken(x):
+        async def broken(image):
             if failure == "raises":
                 raise RuntimeError("onnxruntime exploded")
             return float("nan")
 
-        model.predict = broken
-        model.predict_batch = lambda x: [[broken(x)]]
+        model.steer = broken
         notice = await next_json(ws, "failsafe", timeout=5)
         assert "model failed" in notice["reason"]
         assert throttle_us(daemon) == pytest.approx(1500, abs=TICK)

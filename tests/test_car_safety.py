@@ -7,7 +7,8 @@ from __future__ import annotations
 import asyncio
 import errno
 import logging
-import threading
+import os
+import signal
 
 import pytest
 from browser_helpers import tiny_model
@@ -153,26 +154,24 @@ async def test_a_viewer_closing_its_tab_logs_no_failsafe(daemon, caplog):
 # -- finding 2: an inference that hangs --
 
 
-class HangingModel:
-    """Answers at first, then blocks inside an inference until released."""
+def hang(model) -> None:
+    """The model's sandbox process stops answering mid-inference, as a model that hangs
+    inside onnxruntime would (SIGSTOP: it neither answers nor dies)."""
+    os.kill(model.pid, signal.SIGSTOP)
 
-    name = "hangs.onnx"
-    trained_preprocess = None
 
-    def __init__(self) -> None:
-        self.hang = threading.Event()
-        self.release = threading.Event()
-
-    def predict(self, x):
-        if self.hang.is_set():
-            self.release.wait(30)
-        return 0.2
+def gone(pid: int) -> bool:
+    """The process has ended and been reaped (no zombie left)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
 
 
 async def test_a_hanging_inference_stops_an_autonomous_car_and_the_camera_keeps_running(daemon):
     car = daemon.car
-    model = HangingModel()
-    car.autopilot.model = model
+    model = car.autopilot.model  # the shipped model, in its sandbox process
     ws = await daemon.ws()
     await ws.send_json({"type": "mode", "mode": "autonomous"})
     assert (await next_json(ws, "mode"))["mode"] == "autonomous"
@@ -185,7 +184,7 @@ async def test_a_hanging_inference_stops_an_autonomous_car_and_the_camera_keeps_
     beat = asyncio.create_task(heartbeats())
     try:
         await wait_until(lambda: throttle_us(daemon) > 1550)
-        model.hang.set()
+        hang(model)
         loop = asyncio.get_running_loop()
         hung = loop.time()
         notice = await next_json(ws, "failsafe", timeout=3)
@@ -197,21 +196,17 @@ async def test_a_hanging_inference_stops_an_autonomous_car_and_the_camera_keeps_
         assert daemon.daemon.frames.seq - frames >= 8  # the camera never waited for the model
     finally:
         beat.cancel()
-        model.release.set()
     await ws.close()
 
 
-async def test_an_abandoned_inference_drops_the_model(daemon):
-    car = daemon.car
-    car.autopilot.stall_s = 0.3
-    model = HangingModel()
-    model.hang.set()
-    car.autopilot.model = model
-    try:
+async def test_a_hung_inference_has_its_process_killed_and_drops_the_model(start_daemon):
+    async with start_daemon(autopilot={"inference_timeout_s": 0.3}) as d:
+        car = d.car
+        model = car.autopilot.model
+        hang(model)
         await wait_until(lambda: car.autopilot.model is None, timeout=3)
-        assert (await daemon.status())["model"] is None
-    finally:
-        model.release.set()
+        assert (await d.status())["model"] is None
+        await wait_until(lambda: gone(model.pid), timeout=3)
 
 
 # -- finding 6: SIGTERM on Python 3.11 --

@@ -31,7 +31,7 @@ from test_autopilot import activate, upload
 from test_daemon import TICK, steer_us, wait_until
 
 from rolle import server
-from rolle.config import AutopilotConfig
+from rolle.config import AutopilotConfig, PreprocessConfig
 from rolle.errors import UserError
 from rolle.modelstore import BUILTIN_DIR, ModelStore
 from rolle.pipeline.model import STARTUP_S, ModelError, validate_isolated
@@ -287,15 +287,18 @@ async def test_add_async_keeps_a_good_upload_and_leaves_nothing_of_a_bad_one(
     assert sorted(os.listdir(tmp_path / "models")) == ["mine.onnx"]
 
 
-async def test_load_async_validates_in_a_child_and_leaves_the_default_workers_alone(
+async def test_starting_a_model_validates_it_in_its_process_and_leaves_the_default_workers_alone(
     tmp_path, models
 ):
     store = ModelStore(tmp_path, memory_mb=LOW_MEMORY_MB, timeout_s=TIMEOUT_S)
-    loading = asyncio.create_task(store.load_async(models["endless"]))
+    loading = asyncio.create_task(store.start(models["endless"], PreprocessConfig()))
     while not store.validating and not loading.done():
         await asyncio.sleep(0.01)
     assert await all_default_workers_free()
     with pytest.raises(ModelError, match="did not finish one inference"):
         await loading
-    model = await store.load_async(models["good"])
-    assert model.predict(np.zeros((3, 66, 200), np.float32)) == pytest.approx(0.25, abs=1e-6)
+    model = await store.start(models["good"], PreprocessConfig())
+    try:
+        assert await model.steer(np.zeros((240, 320, 3), np.uint8)) == pytest.approx(0.25, abs=1e-6)
+    finally:
+        model.close()

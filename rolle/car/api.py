@@ -34,7 +34,7 @@ from typing import Any
 from rolle import __version__
 from rolle.car import calibration, codes
 from rolle.car.autonomy import AutonomyCounter, LapTimer
-from rolle.car.autopilot import Autopilot, ModelStalled
+from rolle.car.autopilot import Autopilot, ModelReplaced, ModelStalled
 from rolle.car.codes import Refused
 from rolle.car.lease import Lease
 from rolle.car.session import Session
@@ -49,7 +49,6 @@ from rolle.mailbox import Latest
 log = logging.getLogger("rolle.car")
 
 MODES = ("manual", "autonomous")
-INFERENCE_STALL_S = 2.0  # an inference this slow is abandoned (the car stopped long before)
 
 
 class BusFault(RuntimeError):
@@ -114,7 +113,7 @@ class Car:
         self.sim = sim
         self.config_file = config_file
         self.wheels = Wheels(pwm, steering, throttle, self._bus_failed, self._bus_recovered)
-        self.autopilot = Autopilot(cfg.preprocess, INFERENCE_STALL_S)
+        self.autopilot = Autopilot()
         self.autopilot_throttle = cfg.autopilot.throttle
         self.mode = "manual"
         self.lease = Lease(cfg.failsafe.command_timeout_s, self._timed_out)
@@ -403,15 +402,16 @@ class Car:
         await self.use_model(path)
 
     async def use_model(self, path: Path) -> None:
-        """Validate (in a separate process) and load a model file, then give it to the autopilot."""
+        """Start a model's sandbox process (which validates it), then give it the autopilot;
+        the model it replaces keeps driving until then, and its process ends."""
         try:
-            model = await self.models.load_async(path)
+            model = await self.models.start(path, self.cfg.preprocess)
         except UserError as exc:  # ModelError from validation, ModelBusy (code busy)
             raise Refused(getattr(exc, "code", None) or codes.BAD_MODEL, str(exc)) from None
-        model.name = self.models.active = Path(path).name
-        self.autopilot.model = model
+        self.models.active = model.name
+        self.autopilot.use(model)
         self._model_at = time.monotonic()
-        log.info("model %s active", model.name)
+        log.info("model %s active (process %d)", model.name, model.pid)
         self.notice({"type": "model", "model": model.name})
 
     def stage_upload(self, filename: str) -> Path:
@@ -442,7 +442,7 @@ class Car:
             self._halt(code, reason, release=False)
         else:
             self.notice({"type": "fault", "code": code, "error": reason})
-        if self.autopilot.model is None:  # abandoned after a hang
+        if self.autopilot.model is None:  # its process was killed, or died
             self.models.active = None
             self.notice({"type": "model", "model": None})
 
@@ -487,6 +487,8 @@ class Car:
         if model is not None:
             try:
                 predicted = await self.autopilot.predict(frame.image)
+            except ModelReplaced:  # the new model steers from the next frame
+                pass
             except ModelStalled as exc:
                 self._model_failed(codes.MODEL_STALLED, exc)
             except Exception as exc:  # any model failure: the failsafe, never a crash

@@ -1,73 +1,74 @@
-"""The autopilot's model and the thread it runs in.
+"""The autopilot's model, which runs in a sandbox process of its own.
 
-Inference has a thread of its own, shared with nothing else (not uploads, not the
-camera, not disk work), so a slow disk never delays steering and a model never
-starves the camera. An inference that does not finish in time is abandoned: its
-thread is left to finish on its own, the model is dropped, and the caller stops the car.
+The daemon never runs a model itself: the active model lives in a worker process
+(`rolle.sandbox`) with its own memory limit and a CPU limit per frame. Each frame is
+copied into memory the two processes share, and the answer comes back on a pipe that
+the event loop watches, so inference takes no thread of the daemon and a model never
+starves the camera. An inference that does not finish in time has its process killed;
+a process that dies (killed, crashed, out of memory) takes the model with it, and the
+caller stops the car. Activating a model again starts a fresh process.
 """
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import math
 import time
 
 import numpy as np
 
-from rolle.config import PreprocessConfig
-from rolle.pipeline.model import autopilot_steering
-from rolle.threads import OwnThread
+from rolle.sandbox.client import ModelStalled, SandboxedModel
 
 log = logging.getLogger("rolle.car")
 
+__all__ = ["Autopilot", "ModelReplaced", "ModelStalled"]
 
-class ModelStalled(RuntimeError):
-    """An inference took longer than the stall limit."""
+
+class ModelReplaced(Exception):
+    """The frame's model was replaced while it answered: no answer, and no failure."""
 
 
 class Autopilot:
-    def __init__(self, preprocess: PreprocessConfig, stall_s: float) -> None:
-        self.preprocess = preprocess
-        self.stall_s = stall_s
-        self.model = None  # a rolle.pipeline.model.SteeringModel
-        self._executor = self._new_executor()
+    def __init__(self) -> None:
+        self.model: SandboxedModel | None = None
         self.inference_ms: float | None = None
-
-    @staticmethod
-    def _new_executor() -> OwnThread:
-        return OwnThread("inference")
 
     @property
     def name(self) -> str | None:
         return getattr(self.model, "name", None) if self.model is not None else None
 
+    def use(self, model: SandboxedModel) -> None:
+        """The new model drives from the next frame; the old one's process is killed."""
+        old, self.model = self.model, model
+        self.inference_ms = None
+        if old is not None and old is not model:
+            old.close()
+
     async def predict(self, image: np.ndarray) -> float:
-        """Steering for an upright frame. Raises on a model failure, ModelStalled on a hang."""
+        """Steering for an upright frame. Raises on a model failure, ModelStalled on a hang.
+        A model whose process died is dropped (`model` becomes None)."""
         model = self.model
-        loop = asyncio.get_running_loop()
         started = time.perf_counter()
-        fut = loop.run_in_executor(
-            self._executor, autopilot_steering, model, image, self.preprocess
-        )
-        # asyncio.wait neither cancels the inference nor swallows our own cancellation.
-        done, _ = await asyncio.wait({fut}, timeout=self.stall_s)
-        if not done:
-            self._abandon(model)
-            raise ModelStalled(f"one inference took over {self.stall_s:g} s")
-        prediction = fut.result()
+        try:
+            prediction = await model.steer(image)
+        except Exception:
+            if model.closed:  # another model took over while this one answered
+                raise ModelReplaced from None
+            if not model.alive:
+                self.drop(model)
+            raise
         if not math.isfinite(prediction):
             raise ValueError(f"model returned {prediction}")
         self.inference_ms = (time.perf_counter() - started) * 1000.0
         return max(-1.0, min(1.0, float(prediction)))
 
-    def _abandon(self, model) -> None:
-        """The hung thread keeps the old executor; the next model gets a fresh one."""
-        log.error("inference of %s hung; abandoning it", getattr(model, "name", model))
-        self._executor.shutdown(wait=False, cancel_futures=True)
-        self._executor = self._new_executor()
+    def drop(self, model: SandboxedModel) -> None:
+        """A model whose process is gone no longer drives; the next activation starts afresh."""
         if self.model is model:
+            log.error("the process of model %s ended; the model is dropped", model.name)
             self.model = None
+        model.close()
 
     def close(self) -> None:
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        if self.model is not None:
+            self.model.close()

@@ -158,13 +158,19 @@ def score_samples(
 
 def score_run_dir(
     run_dir: Path,
-    model_path: Path,
+    model: SteeringModel | Path,
     threads: int = 1,
     progress: Callable[[int, int], None] | None = None,
     gate: Callable[[], None] | None = None,
 ) -> dict:
-    """The page's score: every frame predicted (for the curve), errors over the counted ones."""
-    model = SteeringModel(model_path, threads=threads)
+    """The page's score: every frame predicted (for the curve), errors over the counted ones.
+
+    `model` is a model file (loaded here), or anything that answers like a SteeringModel
+    (`name`, `trained_preprocess`, `predict_batch`): the daemon's scoring jobs pass a model
+    running in its sandbox process.
+    """
+    if isinstance(model, str | Path):
+        model = SteeringModel(model, threads=threads)
     with open_run(run_dir, check_images=False) as run:
         ranges = run.excluded
         samples = run.samples
