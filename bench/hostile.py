@@ -25,10 +25,22 @@ Then the time from a SIGKILL of the daemon (what the OOM killer sends) to neutra
 the chip via the unit's ExecStopPost (`rolle neutral`), against a fake chip that
 outlives the daemon (tests/fakecar.py), median over --kills.
 
+The model attacks (issue 26), each against `rolle serve` in a subprocess with the
+`pattern` camera: a model gated on that camera's frames (harmless on every validation
+frame, see tests/hostile_models.py) is uploaded, then activated and driven
+autonomously --rounds times. Measured: whether validation let it in, the failsafe codes,
+the daemon's memory (VmRSS peak over its idle size, and VmHWM), the daemon's threads and
+child processes that still spin 5 s after the last fault, whether a fresh model then
+drives, and the exit status and time of a SIGTERM. Beside it, the issue's own version
+of the model (gated on any input but the all-zero one) is offered to the validator.
+
+- gated-memory: 3 x 512 MB once the gate opens;
+- gated-loop: a Loop of 10^12 iterations once the gate opens.
+
 The daemon gets systemd's default of 1024 open files unless --nofile says otherwise
 (the unit sets LimitNOFILE=4096). Run it niced:
 
-    nice -n 19 python bench/hostile.py [--messages 1000] [--stops 50] [--kills 5] [--only NAME] [--nofile N]
+    nice -n 19 python bench/hostile.py [--messages 1000] [--stops 50] [--kills 5] [--rounds 3] [--only NAME] [--nofile N]
 """
 
 from __future__ import annotations
@@ -36,6 +48,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import resource
 import shlex
 import signal
@@ -372,6 +385,203 @@ def kill_to_neutral(kills: int) -> dict:
     }
 
 
+# -- models gated on the camera's frames, against `rolle serve` (issue 26) --
+
+MODEL_ATTACKS = {"gated-memory": "memory", "gated-loop": "loop"}
+
+
+def _proc_status_mb(pid: int, field: str) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def _tasks(pid: int) -> dict[str, str]:
+    """The stat paths of a process's threads and of its child processes."""
+    paths, kids = {}, []
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        tids = []
+    for tid in tids:
+        paths[f"thread {tid}"] = f"/proc/{pid}/task/{tid}/stat"
+        try:
+            kids += Path(f"/proc/{pid}/task/{tid}/children").read_text().split()
+        except OSError:
+            pass
+    paths.update({f"child {k}": f"/proc/{k}/stat" for k in kids})
+    return paths
+
+
+def _state_cpu(path: str) -> tuple[str, float] | None:
+    try:
+        fields = Path(path).read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return fields[0], (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def _spinning(pid: int, window: float = 2.0, step: float = 0.01) -> list[str]:
+    """Threads and children of `pid` runnable (state R) in 60% of the samples and using CPU:
+    spinning, however little CPU a busy machine gives them."""
+    first = {k: _state_cpu(p) for k, p in _tasks(pid).items()}
+    running: dict[str, int] = {}
+    samples = 0
+    end = time.monotonic() + window
+    while time.monotonic() < end:
+        samples += 1
+        for k, p in _tasks(pid).items():
+            sc = _state_cpu(p)
+            running[k] = running.get(k, 0) + bool(sc and sc[0] == "R")
+        await asyncio.sleep(step)
+    out = []
+    for k, p in _tasks(pid).items():
+        sc, sc0 = _state_cpu(p), first.get(k)
+        used = sc[1] - (sc0[1] if sc0 else sc[1]) if sc else 0.0
+        if running.get(k, 0) >= 0.6 * samples and used > 0.05 * window:
+            out.append(k)
+    return out
+
+
+async def _notice(ws, type_: str, timeout: float, skip: tuple = ()) -> dict | None:
+    end = time.monotonic() + timeout
+    while (left := end - time.monotonic()) > 0:
+        try:
+            msg = await ws.receive(timeout=left)
+        except TimeoutError:
+            return None
+        if msg.type == aiohttp.WSMsgType.TEXT:
+            data = json.loads(msg.data)
+            if data.get("type") == type_ and data.get("code") not in skip:
+                return data
+        elif msg.type != aiohttp.WSMsgType.BINARY:
+            return None
+    return None
+
+
+async def _model_attack(url: str, pid: int, model: Path, fresh: Path, rounds: int) -> dict:
+    out: dict = {"codes": []}
+    peak = [0.0]
+
+    async def sample() -> None:
+        while True:
+            peak[0] = max(peak[0], _proc_status_mb(pid, "VmRSS") or 0.0)
+            await asyncio.sleep(0.01)
+
+    async def upload(s, path: Path) -> tuple[int, dict]:
+        form = aiohttp.FormData()
+        form.add_field("file", path.read_bytes(), filename=path.name)
+        async with s.post(f"{url}/api/models", data=form, headers=BEARER) as r:
+            return r.status, await r.json()
+
+    async def drive(ws, until) -> None:
+        await ws.send_json({"type": "drive", "steering": 0.0, "throttle": 0.0})
+        await ws.send_json({"type": "mode", "mode": "autonomous"})
+        beat = asyncio.create_task(_beat(ws))
+        try:
+            return await until
+        finally:
+            beat.cancel()
+
+    sampler = asyncio.create_task(sample())
+    async with aiohttp.ClientSession() as s:
+        status, body = await upload(s, model)
+        out["validation"] = "passed" if status == 201 else body.get("error")
+        if status != 201:
+            sampler.cancel()
+            return out
+        ws = await s.ws_connect(f"{url}/ws", headers=BEARER)
+        last_fault = time.monotonic()
+        for _ in range(rounds):
+            async with s.post(f"{url}/api/models/{model.name}/activate", headers=BEARER) as r:
+                if r.status != 200:
+                    out["codes"].append(f"activate {r.status}")
+                    break
+            fs = await drive(ws, _notice(ws, "failsafe", 30, skip=("no_command",)))
+            out["codes"].append(fs["code"] if fs else "no failsafe in 30 s")
+            last_fault = time.monotonic()
+            gone = await _notice(ws, "model", 15)  # the model goes with its process
+            out.setdefault("model_dropped", []).append(bool(gone) and gone.get("model") is None)
+        await ws.close()
+        await asyncio.sleep(max(0.0, last_fault + 5.0 - time.monotonic()))
+        out["spinning_5s_after"] = await _spinning(pid)
+        sampler.cancel()
+        out["peak_rss_mb"] = round(peak[0], 1)
+        status, _ = await upload(s, fresh)
+        ws = await s.ws_connect(f"{url}/ws", headers=BEARER)
+        async with s.post(f"{url}/api/models/{fresh.name}/activate", headers=BEARER) as r:
+            activated = r.status == 200
+        steering = None
+        if activated:
+
+            async def steered():
+                while (t := await _notice(ws, "telemetry", 10)) is not None:
+                    if t.get("mode") == "autonomous" and t.get("predicted") is not None:
+                        return t["steering"]
+                return None
+
+            steering = await drive(ws, steered())
+        out["fresh_model_drives"] = steering is not None and abs(steering - 0.5) < 1e-3
+        await ws.close()
+    return out
+
+
+async def _beat(ws) -> None:
+    while True:
+        await ws.send_json({"type": "heartbeat"})
+        await asyncio.sleep(0.05)
+
+
+def model_attack(name: str, rounds: int) -> dict:
+    from browser_helpers import tiny_model
+    from hostile_models import gated_endless_model, gated_greedy_model
+    from serve import start_serve
+
+    from rolle.pipeline.model import ModelError, validate_isolated
+
+    build = {"memory": gated_greedy_model, "loop": gated_endless_model}[MODEL_ATTACKS[name]]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        model = build(tmp / f"{name}.onnx")
+        fresh = tiny_model(tmp / "fresh.onnx", steering=0.5)
+        anything = build(tmp / f"{name}-on-anything.onnx", gate="nonzero")
+        try:
+            validate_isolated(anything, timeout_s=10.0)
+            issue_model = "passed"
+        except ModelError as exc:
+            issue_model = f"refused: {exc}"
+        proc, url = start_serve(tmp / "data", "pattern")
+        try:
+            time.sleep(2.0)
+            idle = _proc_status_mb(proc.pid, "VmRSS")
+            row = asyncio.run(_model_attack(url, proc.pid, model, fresh, rounds))
+            hwm = _proc_status_mb(proc.pid, "VmHWM")
+        finally:
+            started = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            try:
+                code = proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                code = f"killed after 30 s ({proc.wait()})"
+            stopped_s = time.monotonic() - started
+    peak = row.pop("peak_rss_mb", None)
+    return {
+        "attack": name,
+        "issue_model_validation": issue_model,
+        **row,
+        "idle_rss_mb": idle,
+        "peak_rss_growth_mb": None if peak is None or idle is None else round(peak - idle, 1),
+        "hwm_mb": hwm,
+        "sigterm_exit": code,
+        "sigterm_s": round(stopped_s, 2),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -379,7 +589,12 @@ def main() -> None:
     ap.add_argument("--messages", type=int, default=1000, help="drive messages (default 1000)")
     ap.add_argument("--stops", type=int, default=50, help="Stops per scenario (default 50)")
     ap.add_argument("--kills", type=int, default=5, help="SIGKILLs to time (default 5)")
-    ap.add_argument("--only", choices=[*SCENARIOS, "kill"], help="one scenario (default: all)")
+    ap.add_argument(
+        "--rounds", type=int, default=3, help="activations per model attack (default 3)"
+    )
+    ap.add_argument(
+        "--only", choices=[*SCENARIOS, "kill", *MODEL_ATTACKS], help="one scenario (default: all)"
+    )
     ap.add_argument(
         "--nofile",
         type=int,
@@ -399,8 +614,11 @@ def main() -> None:
         return
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(args.nofile, hard), hard))
-    names = [args.only] if args.only else [*SCENARIOS, "kill"]
+    names = [args.only] if args.only else [*SCENARIOS, "kill", *MODEL_ATTACKS]
     for name in names:
+        if name in MODEL_ATTACKS:
+            print(json.dumps(model_attack(name, args.rounds)), flush=True)
+            continue
         row = kill_to_neutral(args.kills) if name == "kill" else scenario(name, args)
         print(json.dumps({"scenario": name, **row} if name == "kill" else row), flush=True)
 

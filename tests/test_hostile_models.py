@@ -301,4 +301,4 @@ async def test_starting_a_model_validates_it_in_its_process_and_leaves_the_defau
     try:
         assert await model.steer(np.zeros((240, 320, 3), np.uint8)) == pytest.approx(0.25, abs=1e-6)
     finally:
-        model.close()
+        model.close(wait=True)

@@ -255,21 +255,22 @@ async def test_a_model_that_answers_nan_on_camera_frames_stops_the_car_and_keeps
         await ws.close()
 
 
-async def test_a_killed_model_process_stops_the_car_and_drops_the_model(daemon):
-    car = daemon.car
-    model = car.autopilot.model  # the shipped model, in its process
-    ws = await daemon.ws()
-    await next_json(ws, "hello")
-    async with autonomous(daemon, ws):
-        await wait_until(lambda: car.mode == "autonomous" and not neutral(daemon), timeout=5)
-        os.kill(model.pid, signal.SIGKILL)  # as the kernel's OOM killer would
-        failsafe = await notice(ws, "failsafe", timeout=5)
-    assert failsafe["code"] == "model_failed" and "killed" in failsafe["reason"]
-    assert neutral(daemon) and car.mode == "manual"
-    await wait_until(lambda: car.autopilot.model is None)
-    assert (await activate(daemon, "pilotnet.onnx"))[0] == 200  # a fresh process
-    assert car.autopilot.model.pid != model.pid and car.autopilot.model.alive
-    await ws.close()
+async def test_a_killed_model_process_stops_the_car_and_drops_the_model(start_daemon):
+    async with start_daemon(camera={"source": "pattern"}) as d:
+        car = d.car
+        model = car.autopilot.model  # the shipped model, in its process
+        ws = await d.ws()
+        await next_json(ws, "hello")
+        async with autonomous(d, ws):
+            await wait_until(lambda: car.mode == "autonomous" and not neutral(d), timeout=5)
+            os.kill(model.pid, signal.SIGKILL)  # as the kernel's OOM killer would
+            failsafe = await notice(ws, "failsafe", timeout=5)
+        assert failsafe["code"] == "model_failed" and "killed" in failsafe["reason"]
+        assert neutral(d) and car.mode == "manual"
+        await wait_until(lambda: car.autopilot.model is None)
+        assert (await activate(d, "pilotnet.onnx"))[0] == 200  # a fresh process
+        assert car.autopilot.model.pid != model.pid and car.autopilot.model.alive
+        await ws.close()
 
 
 async def test_activating_another_model_ends_the_old_ones_process(daemon, hostile):
@@ -385,7 +386,7 @@ async def test_a_frame_through_the_sandbox_gets_the_answer_the_model_gives_in_pr
         )
         assert model.alive
     finally:
-        model.close()
+        model.close(wait=True)
     assert not model.alive and gone(model.pid)
 
 

@@ -67,8 +67,8 @@ class Autopilot:
         if self.model is model:
             log.error("the process of model %s ended; the model is dropped", model.name)
             self.model = None
-        model.close()
 
     def close(self) -> None:
+        """The daemon stops: the model's process is killed and reaped before this returns."""
         if self.model is not None:
-            self.model.close()
+            self.model.close(wait=True)

@@ -133,6 +133,7 @@ class ModelProcess:
             os.close(req_r)
             os.close(rep_w)
         os.set_blocking(self.request_fd, False)  # a request is 17 bytes: it never fills the pipe
+        os.set_blocking(self.reply_fd, False)  # read only what is there, from the event loop too
 
     @property
     def pid(self) -> int:
@@ -410,11 +411,12 @@ class SandboxedModel(_Model):
         self._end()
         return await asyncio.shield(self._reaped)
 
-    def close(self) -> None:
-        """Kill and reap now (the daemon stops, or another model takes over)."""
+    def close(self, wait: bool = False) -> None:
+        """Kill the process (another model takes over, the daemon stops); the loop reaps
+        it in the background, or, with `wait`, this call does before it returns."""
         self.closed = True
         self._end(kill="the daemon is done with it")
-        if not self._reaped.done():
+        if wait and not self._reaped.done():
             self._reaped.set_result(self.process.wait(REAP_GIVE_UP_S))
 
 
