@@ -87,9 +87,12 @@ async def viewers(url: str, n: int, seconds: float) -> None:
     print(json.dumps({"viewer_fps": fps}), flush=True)
 
 
-async def measure_latency(daemon: Daemon, messages: int, takeover: bool = False) -> list[float]:
+async def measure_latency(
+    daemon: Daemon, messages: int, takeover: bool = False, inference: list | None = None
+) -> list[float]:
     """Manual drives; or, with `takeover`, takeover drives in autonomous mode (the model
-    running on every frame and its prediction recorded, the pilot's drive steering)."""
+    running on every frame and its prediction recorded, the pilot's drive steering).
+    `inference` gets the telemetry's `inference_ms` of every frame meanwhile."""
     bus = daemon.hw.bus
     reg = channel_register(daemon.cfg.steering.channel)
     loop = asyncio.get_running_loop()
@@ -111,8 +114,11 @@ async def measure_latency(daemon: Daemon, messages: int, takeover: bool = False)
         )
 
         async def drain():
-            async for _ in ws:
-                pass
+            async for msg in ws:
+                if inference is not None and msg.type == aiohttp.WSMsgType.TEXT:
+                    t = json.loads(msg.data)
+                    if t.get("type") == "telemetry" and t.get("inference_ms") is not None:
+                        inference.append(t["inference_ms"])
 
         reader = asyncio.create_task(drain())
         if takeover:
@@ -207,8 +213,9 @@ def main() -> None:
         )  # fmt: skip
         time.sleep(2.0)
         lat = asyncio.run(measure_latency(daemon, args.messages))
+        inference: list[float] = []
         lat_takeover = (
-            asyncio.run(measure_latency(daemon, args.messages, takeover=True))
+            asyncio.run(measure_latency(daemon, args.messages, takeover=True, inference=inference))
             if args.takeover
             else None
         )
@@ -228,6 +235,11 @@ def main() -> None:
             f"  takeover drives in autonomous mode: p50 {statistics.median(lat_takeover):.3f} ms"
             f"   p99 {percentile(lat_takeover, 99):.3f} ms   max {max(lat_takeover):.3f} ms"
         )
+        if inference:
+            print(
+                f"  autonomous inference (telemetry inference_ms, {len(inference)} frames):"
+                f" p50 {statistics.median(inference):.3f} ms   p99 {percentile(inference, 99):.3f} ms"
+            )
     print(f"  viewers received {statistics.median(viewer_fps):.1f} fps each (median)")
     cpu = asyncio.run(measure_cpu(args.camera, args.cpu_seconds))
     print(
