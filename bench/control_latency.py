@@ -6,7 +6,8 @@
    thread of this process so both ends share one clock; the viewers run in a
    subprocess so their decoding does not compete for this process's GIL.
 2. CPU: `rolle serve` in a subprocess at 32 fps with one viewer; CPU time over a
-   window divided by wall time, as a share of one core.
+   window divided by wall time, as a share of one core: the daemon's and its model
+   process's (the model runs in a sandbox process of its own, on every frame).
 
     python bench/control_latency.py [--messages 2000] [--camera sim|pattern] [--cpu-seconds 10] [--takeover]
 """
@@ -144,10 +145,24 @@ async def measure_latency(
     return lat
 
 
-def proc_cpu_seconds(pid: int) -> float:
+def proc_cpu_seconds(pid: int, children: bool = True) -> float:
+    """The CPU time of a process and, with `children`, of its live child processes (the
+    daemon's model runs in one: its inference is the daemon's work)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     ticks = os.sysconf("SC_CLK_TCK")
-    return (int(fields[11]) + int(fields[12])) / ticks
+    total = (int(fields[11]) + int(fields[12])) / ticks
+    if children:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            try:
+                kids = Path(f"/proc/{pid}/task/{tid}/children").read_text().split()
+            except OSError:
+                continue
+            for kid in kids:
+                try:
+                    total += proc_cpu_seconds(int(kid), children=False)
+                except OSError:
+                    pass
+    return total
 
 
 async def measure_cpu(camera: str, seconds: float) -> dict:

@@ -117,11 +117,16 @@ def _stats() -> dict[str, tuple[str, float]]:
     return now
 
 
-async def spinning(window: float = 1.0, step: float = 0.01) -> list[str]:
-    """The daemon's threads and child processes that spin: running or waiting for a core
-    (state R) in most samples over `window`, and using CPU. Load-independent, unlike a
-    share of a core: on a busy machine a spinning thread gets little CPU, but it is
-    always runnable, where an idle one sleeps."""
+def existing() -> set[str]:
+    """The threads and child processes there are now (the test session's, before a daemon)."""
+    return set(_stats())
+
+
+async def spinning(before: set[str], window: float = 1.0, step: float = 0.01) -> list[str]:
+    """The threads and child processes, new since `before` (the daemon's), that spin:
+    running or waiting for a core (state R) in most samples over `window`, and using
+    CPU. Load-independent, unlike a share of a core: on a busy machine a spinning thread
+    gets little CPU, but it is always runnable, where an idle one sleeps."""
     first = _stats()
     running: dict[str, int] = {}
     samples = 0
@@ -136,7 +141,8 @@ async def spinning(window: float = 1.0, step: float = 0.01) -> list[str]:
     return [
         name
         for name, (_state, cpu) in last.items()
-        if running.get(name, 0) >= SPINNING * samples
+        if name not in before
+        and running.get(name, 0) >= SPINNING * samples
         and cpu - first.get(name, ("", cpu))[1] > 0.05 * window
     ]
 
@@ -201,6 +207,7 @@ async def model_failsafe(ws, timeout: float) -> dict:
 async def test_a_model_gated_on_camera_frames_cannot_grow_the_daemon_or_leave_it_spinning(
     start_daemon, hostile, attack, code
 ):
+    before = existing()
     async with start_daemon(camera={"source": "pattern"}) as d:
         status, body = await upload(d, hostile[attack])
         assert status == 201, body  # shut on every validation frame: it passes
@@ -219,8 +226,8 @@ async def test_a_model_gated_on_camera_frames_cannot_grow_the_daemon_or_leave_it
             assert (await d.status())["model"] is None
             await wait_until(lambda: gone(pid), timeout=5)  # killed or ended, and reaped
             await asyncio.sleep(max(0.0, fault + 5.0 - asyncio.get_running_loop().time()))
-            assert await spinning() == []
-            assert children() == []
+            assert await spinning(before) == []
+            assert set(children()) <= {int(k.split()[1]) for k in before if "process" in k}
         finally:
             grew = watch.stop()
         assert grew <= RSS_BUDGET_MB, f"the daemon grew by {grew:.0f} MB"
@@ -275,10 +282,11 @@ async def test_a_killed_model_process_stops_the_car_and_drops_the_model(start_da
 
 async def test_activating_another_model_ends_the_old_ones_process(daemon, hostile):
     old = daemon.car.autopilot.model
+    others = set(children()) - {old.pid}
     assert (await upload(daemon, hostile["fresh"]))[0] == 201
     assert (await activate(daemon, "fresh.onnx"))[0] == 200
     await wait_until(lambda: gone(old.pid), timeout=5)
-    assert children() == [daemon.car.autopilot.model.pid]
+    assert set(children()) - others == {daemon.car.autopilot.model.pid}
 
 
 def _serve_config(tmp_path: Path) -> Path:
@@ -331,6 +339,7 @@ async def test_scoring_a_hostile_model_ends_the_job_in_an_error_and_the_next_sco
         for i in range(40):
             w.write(1000.0 + i / 32, camera.read()[0], 0.0, 0.3, "manual")
         w.close()
+        others = set(children())
         for attack, says in (("loop", "s of CPU for one frame"), ("memory", "MB its process")):
             assert (await upload(d, hostile[attack]))[0] == 201
             status, body = await post_score(d, "pattern", {"model": hostile[attack].name})
@@ -338,7 +347,7 @@ async def test_scoring_a_hostile_model_ends_the_job_in_an_error_and_the_next_sco
             job = await finished_job(d, body["job"], timeout=60)
             assert job["state"] == "error", job
             assert says in job["error"] and "\n" not in job["error"], job
-        assert children() == [d.car.autopilot.model.pid]  # no scoring process left
+        assert set(children()) <= others  # no scoring process left
         assert (await upload(d, hostile["fresh"]))[0] == 201
         status, body = await post_score(d, "pattern", {"model": "fresh.onnx"})
         assert status == 202, body

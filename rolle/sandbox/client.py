@@ -348,9 +348,8 @@ class SandboxedModel(_Model):
         waiting = self._waiting
         # asyncio.wait neither cancels the future nor swallows our own cancellation.
         done, _ = await asyncio.wait({waiting}, timeout=max(0.0, deadline - self._loop.time()))
-        if not done:
+        if not done:  # killed now, reaped by the loop soon: nothing more to wait for here
             self._end(kill=f"one frame took over {self.limits.timeout_s:g} s")
-            await self._exit_status()
             self._waiting = None
             raise ModelStalled(
                 f"{self.name} did not answer one frame within {self.limits.timeout_s:g} s "
