@@ -31,7 +31,8 @@ from rolle.errors import UserError
 from rolle.jobs import LOWEST_PRIORITY
 from rolle.pipeline.model import check_file
 from rolle.resources import DEFAULT_MODEL, builtin_models_dir
-from rolle.sandbox.client import Limits, SandboxedModel, ScoringModel
+from rolle.sandbox.client import Limits, SandboxedModel
+from rolle.sandbox.scoring import ScoringModel
 from rolle.threads import OwnThread
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}\.onnx$")

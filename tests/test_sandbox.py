@@ -47,13 +47,8 @@ from rolle.hw.camera import PatternCamera
 from rolle.modelstore import BUILTIN_DIR
 from rolle.pipeline.model import ModelError, SteeringModel, autopilot_steering, validate_isolated
 from rolle.pipeline.runwriter import RunWriter, run_meta
-from rolle.sandbox.client import (
-    Limits,
-    ModelCrashed,
-    ModelStalled,
-    SandboxedModel,
-    ScoringModel,
-)
+from rolle.sandbox.client import Limits, ModelCrashed, ModelStalled, SandboxedModel
+from rolle.sandbox.scoring import ScoringModel
 
 SHIPPED = BUILTIN_DIR / "pilotnet.onnx"
 RSS_BUDGET_MB = 100

@@ -2,7 +2,8 @@
 
 `SandboxedModel` is the autopilot's: one frame at a time from the event loop, with no
 thread of the daemon involved (the reply pipe is watched by the loop itself).
-`ScoringModel` is a scoring job's: batches, from the job's own thread, blocking.
+`rolle.sandbox.scoring.ScoringModel` is a scoring job's: batches, from the job's own
+thread, blocking. Both stand on `ModelProcess`, here.
 
 Whatever the model does, it does in the other process. The daemon holds only the
 shared buffer (the size of a frame, or of a batch) and a few bytes of replies:
@@ -24,12 +25,10 @@ import asyncio
 import json
 import logging
 import os
-import select
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,7 +43,6 @@ from rolle.pipeline.model import (
     trained_preprocess,
     validation_verdict,
 )
-from rolle.pipeline.preprocess import INPUT_SHAPE
 from rolle.sandbox import protocol
 
 log = logging.getLogger("rolle.sandbox")
@@ -223,7 +221,7 @@ class ModelProcess:
         return ModelCrashed(f"{name}'s process ended (exit status {returncode})")
 
 
-def _report(body: bytes) -> dict:
+def parse_report(body: bytes) -> dict:
     try:
         report = json.loads(body.decode("utf-8", "replace"))
     except ValueError:
@@ -231,8 +229,8 @@ def _report(body: bytes) -> dict:
     return report if isinstance(report, dict) else {}
 
 
-def _error(name: str, body: bytes, limits: Limits) -> tuple[ModelError, bool]:
-    info = _report(body)
+def error_of(name: str, body: bytes, limits: Limits) -> tuple[ModelError, bool]:
+    info = parse_report(body)
     if info.get("memory"):
         text = (
             f"{name} asked for more than the {limits.memory_mb} MB its process may use "
@@ -244,7 +242,7 @@ def _error(name: str, body: bytes, limits: Limits) -> tuple[ModelError, bool]:
     return ModelError(text), bool(info.get("fatal"))
 
 
-class _Model:
+class ModelInfo:
     """What both kinds share: the model's name and metadata, from its report."""
 
     def _adopt(self, report: dict) -> None:
@@ -260,7 +258,7 @@ class _Model:
 _DIED = object()
 
 
-class SandboxedModel(_Model):
+class SandboxedModel(ModelInfo):
     """A model in its own process, answering frames for the event loop."""
 
     def __init__(self, process: ModelProcess, loop: asyncio.AbstractEventLoop) -> None:
@@ -304,7 +302,7 @@ class SandboxedModel(_Model):
             raise
         self._waiting = None
         if reply is not _DIED and reply[0] == protocol.REPORT:
-            report = _report(reply[4])
+            report = parse_report(reply[4])
             if report.get("ok"):
                 self._adopt(report)
                 return self
@@ -361,7 +359,7 @@ class SandboxedModel(_Model):
             raise self.process.death(await self._exit_status())
         kind, _seq, value, ms, body = reply
         if kind == protocol.ERROR:
-            error, fatal = _error(self.name, body, self.limits)
+            error, fatal = error_of(self.name, body, self.limits)
             if fatal:
                 self._end()
             raise error
@@ -417,94 +415,3 @@ class SandboxedModel(_Model):
         self._end(kill="the daemon is done with it")
         if wait and not self._reaped.done():
             self._reaped.set_result(self.process.wait(REAP_GIVE_UP_S))
-
-
-# -- a scoring job's: blocking, from its own thread, batches --
-
-
-class ScoringModel(_Model):
-    """A model in its own process, answering batches for one scoring job (a thread).
-
-    `stopping()` is asked while waiting: when it says yes, the process is killed and the
-    call raises ModelCrashed. Use it as a context manager, so the process always ends.
-    """
-
-    def __init__(
-        self,
-        path: str | os.PathLike,
-        limits: Limits,
-        batch: int = 32,
-        stopping: Callable[[], bool] = lambda: False,
-    ) -> None:
-        self.path = Path(path)
-        self.name = self.path.name
-        self.limits = limits
-        self._stopping = stopping
-        self.process = ModelProcess(
-            self.path, limits, batch * int(np.prod(INPUT_SHAPE)) * 4, PreprocessConfig()
-        )
-        try:
-            reply = self._wait(0, limits.validate_timeout_s + STARTUP_S, loading=True)
-            report = _report(reply[4]) if reply is not None else None
-            if report is None or not report.get("ok"):
-                raise self.process.verdict(self._exit_status(), report)
-            self._adopt(report)
-        except BaseException:
-            self.close()
-            raise
-
-    def predict_batch(self, x: np.ndarray) -> np.ndarray:
-        """float32 [N, 3, 66, 200] -> steering [N] in [-1, 1], as SteeringModel's."""
-        x = np.asarray(x, dtype=np.float32)
-        if x.ndim != 4 or x.shape[1:] != INPUT_SHAPE:
-            raise ValueError(f"expected a [N, 3, 66, 200] batch, got shape {list(x.shape)}")
-        n = len(x)
-        if n == 0:
-            return np.zeros(0, np.float32)
-        self.process.buffer.put(x)
-        seq = self.process.request(protocol.BATCH, n)
-        # The CPU limit is per frame; by the clock, a niced process beside a busy car may
-        # wait a long time for a core, so the clock only catches a process that is stuck.
-        reply = self._wait(seq, 60.0 + self.limits.timeout_s * n)
-        if reply is None:
-            raise self.process.death(self._exit_status())
-        if reply[0] == protocol.ERROR:
-            error, _fatal = _error(self.name, reply[4], self.limits)
-            raise error
-        return np.clip(self.process.buffer.array(np.float32, (n,)).copy(), -1.0, 1.0)
-
-    def _wait(self, seq: int, timeout: float, loading: bool = False):
-        """The reply to `seq`, or None if the process ended (or was killed: too slow, stopped)."""
-        deadline = time.monotonic() + timeout
-        while True:
-            if self._stopping():
-                self.process.kill("the job was stopped")
-                return None
-            left = deadline - time.monotonic()
-            if left <= 0:
-                limit = self.limits.validate_timeout_s if loading else timeout
-                self.process.kill(f"no answer within {limit:g} s")
-                return None
-            ready, _, _ = select.select([self.process.reply_fd], [], [], min(0.1, left))
-            if not ready:
-                continue
-            replies = self.process.read()
-            if replies is None:
-                return None
-            for reply in replies:
-                if reply[1] == seq:
-                    return reply
-
-    def _exit_status(self) -> int | None:
-        return self.process.end("it closed its pipe but did not end")
-
-    def close(self) -> None:
-        self.process.kill("the job is done with it")
-        self.process.wait(REAP_GIVE_UP_S)
-        self.process.close_pipes()
-
-    def __enter__(self) -> ScoringModel:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
