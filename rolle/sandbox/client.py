@@ -9,11 +9,12 @@ Whatever the model does, it does in the other process. The daemon holds only the
 shared buffer (the size of a frame, or of a batch) and a few bytes of replies:
 
 - an answer that does not come within `timeout_s` (wall clock): the process is
-  killed (SIGKILL), reaped, and the call raises `ModelStalled`;
+  killed (SIGKILL) and reaped by the loop, and the call raises `ModelStalled`;
 - a process that ends by itself (the kernel's CPU timer for one frame, a crash, the
   OOM killer): `ModelStalled` for the CPU timer, else `ModelCrashed`;
-- a model error (NaN, onnxruntime's own, a failed allocation): `ModelError`, and the
-  process lives on unless the error was memory running out.
+- a model error (NaN, onnxruntime's own): `ModelError`, and the process lives on;
+- memory running out (an allocation over the limit): `ModelError`, and the process
+  ends, as onnxruntime's state after it is not to be trusted.
 
 A dead process stays dead: the next model (or the same one, activated again) gets a
 fresh process.
