@@ -40,8 +40,8 @@ def road_frame(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
         a, b = i / 8, (i + 0.5) / 8
         ya, yb = int(height - a * (height - horizon)), int(height - b * (height - horizon))
         cv2.line(img, (vx, ya), (vx, yb), (220, 220, 220), max(1, int(4 * (1 - a))))
-    grain = np.random.default_rng(SEED).normal(0.0, 6.0, img.shape)
-    return np.clip(img + grain, 0, 255).astype(np.uint8)
+    grain = np.random.default_rng(SEED).integers(-10, 11, img.shape, dtype=np.int16)
+    return np.clip(img + grain, 0, 255).astype(np.uint8)  # int16: a few ms, not 60
 
 
 def noise_frame(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
