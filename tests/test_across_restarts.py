@@ -153,7 +153,10 @@ async def _save_left(url: str, token: str, left_us: float) -> dict:
         msg = {"type": "calibrate", "steering": {"left_us": left_us}, "save": True}
         await ws.send_json(msg)
         while True:
-            got = json.loads((await ws.receive(timeout=10)).data)
+            frame = await ws.receive(timeout=10)
+            if frame.type != aiohttp.WSMsgType.TEXT:
+                continue  # the camera's JPEG frames arrive on the same socket
+            got = json.loads(frame.data)
             if got.get("type") in ("calibration", "error"):
                 return got
 
