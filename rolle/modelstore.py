@@ -20,10 +20,14 @@ import re
 import shutil
 import tempfile
 import threading
+from datetime import UTC, datetime
 from pathlib import Path
 
+from rolle.car import codes
+from rolle.car.codes import Refused
 from rolle.config import AutopilotConfig, Config
 from rolle.errors import UserError
+from rolle.pipeline.onnxinfo import file_info
 from rolle.resources import DEFAULT_MODEL, builtin_models_dir
 from rolle.threads import OwnThread
 
@@ -41,6 +45,10 @@ class ModelBusy(UserError):
     """Another model is being validated right now (code `busy`)."""
 
     code = "busy"
+
+
+def _iso(timestamp: float) -> str:
+    return datetime.fromtimestamp(timestamp, UTC).astimezone().isoformat(timespec="seconds")
 
 
 def clean_name(filename: str) -> str:
@@ -75,6 +83,7 @@ class ModelStore:
         self.active: str | None = None
         self._validating = threading.Lock()
         self._validated: dict[tuple, dict] = {}  # file identity -> the validator's report
+        self._info: dict[tuple, dict] = {}  # file identity -> outputs and metadata, for list()
         # Loading a validated model here, and copying uploads, wait in a thread of their own:
         # never the default executor, which the camera and disk work share.
         self._executor = OwnThread("models")
@@ -115,15 +124,72 @@ class ModelStore:
 
     def list(self) -> list[dict]:
         builtin = self._builtin()
-        return [
-            {
-                "name": name,
-                "bytes": p.stat().st_size,
-                "builtin": name in builtin,
-                "active": name == self.active,
-            }
-            for name, p in sorted(self._all().items())
-        ]
+        out = []
+        for name, p in sorted(self._all().items()):
+            try:
+                st = p.stat()
+            except OSError:  # deleted between the listing and now
+                continue
+            info = self._file_info(p, st)
+            out.append(
+                {
+                    "name": name,
+                    "bytes": st.st_size,
+                    "builtin": name in builtin,
+                    "active": name == self.active,
+                    "modified": _iso(st.st_mtime),
+                    "created": info["metadata"].get("rolle.created"),
+                    "outputs": info["outputs"],
+                    "validation": self._validation(p),
+                }
+            )
+        return out
+
+    def _file_info(self, path: Path, st: os.stat_result) -> dict:
+        """Outputs and metadata read from the file itself (no onnxruntime), once per version."""
+        key = (str(path), st.st_ino, st.st_size, st.st_mtime_ns)
+        info = self._info.get(key)
+        if info is None:
+            try:
+                info = file_info(path)
+            except (OSError, ValueError) as exc:
+                info = {"outputs": None, "metadata": {}, "error": str(exc)}
+            if len(self._info) > 64:  # old versions of re-uploaded files
+                self._info.clear()
+            self._info[key] = info
+        return info
+
+    def _validation(self, path: Path) -> dict | None:
+        """What the validator reported for this very file, or None: not validated since start."""
+        try:
+            report = self._validated.get(self._identity(path))
+        except OSError:
+            return None
+        if report is None:
+            return None
+        return {"ok": bool(report.get("ok", True))} | {
+            k: report[k] for k in ("seconds", "model_mb") if k in report
+        }
+
+    # -- deleting an upload --
+
+    def delete(self, name: str) -> None:
+        """Delete an uploaded model. Refused (`model_not_found`, `model_shipped`,
+        `model_active`) changes nothing; OSError when the file cannot be removed."""
+        if name in self._builtin():
+            raise Refused(codes.MODEL_SHIPPED, f"{name} ships with RollE and cannot be deleted")
+        path = self._uploaded().get(name) if NAME.fullmatch(name or "") else None
+        if path is None:  # only an upload's own file is ever removed
+            raise Refused(codes.MODEL_NOT_FOUND, f"no model named {name!r}")
+        if name == self.active:
+            raise Refused(
+                codes.MODEL_ACTIVE,
+                f"{name} is the active model; activate another one before deleting it",
+            )
+        resolved = str(path.resolve())
+        path.unlink()
+        for key in [k for k in self._validated if k[0] == resolved]:
+            self._validated.pop(key, None)
 
     # -- validation: in a separate process, one at a time --
 

@@ -86,6 +86,8 @@ def _refused(exc: Refused) -> web.Response:
     status = {
         codes.NOT_FOUND: 404,
         codes.MODEL_NOT_FOUND: 404,
+        codes.MODEL_SHIPPED: 403,
+        codes.MODEL_ACTIVE: 409,
         codes.BUSY: 409,
         codes.STORAGE: 507,
     }.get(exc.code, 400)
@@ -331,10 +333,7 @@ async def run_frame(request: web.Request) -> web.StreamResponse:
 
 @_refusals
 async def run_set_excluded(request: web.Request) -> web.Response:
-    car = _car(request)
-    run_id = _review_run(request)
-    if car.runs.busy(run_id):
-        return _fail(409, "busy", "that run is being recorded; stop recording first")
+    run_id = _idle_run(request)
     body = await _json_object(request)
     if "ranges" not in body:
         return _fail(400, "bad_message", "the body needs 'ranges': [[first, last], ...]")
@@ -402,8 +401,13 @@ async def job_status(request: web.Request) -> web.Response:
 # -- models --
 
 
+async def _models(car: Car) -> list[dict]:
+    """The listing reads each model file's header once per version: in a thread."""
+    return await asyncio.to_thread(car.models.list)
+
+
 async def models_list(request: web.Request) -> web.Response:
-    return web.json_response(_car(request).models.list())
+    return web.json_response(await _models(_car(request)))
 
 
 async def models_upload(request: web.Request) -> web.Response:
@@ -447,17 +451,29 @@ async def models_upload(request: web.Request) -> web.Response:
     finally:
         if staged is not None:
             car.models.discard(staged)
-    return web.json_response({"name": name, "models": car.models.list()}, status=201)
+    active = name == car.models.active  # a new version of the active model is loaded at once
+    return web.json_response(
+        {"name": name, "active": active, "models": await _models(car)}, status=201
+    )
 
 
 async def models_activate(request: web.Request) -> web.Response:
+    return await _model_change(request, Car.activate_model, "active")
+
+
+async def models_delete(request: web.Request) -> web.Response:
+    return await _model_change(request, Car.delete_model, "deleted")
+
+
+async def _model_change(request: web.Request, change, key: str) -> web.Response:
+    """Activate or delete the named model; answers `{key: name, "models": [...]}`."""
     car = _car(request)
     name = request.match_info["name"]
     try:
-        await car.activate_model(name)
+        await change(car, name)
     except Refused as exc:
         return _refused(exc)
-    return web.json_response({"active": name, "models": car.models.list()})
+    return web.json_response({key: name, "models": await _models(car)})
 
 
 async def calibration(request: web.Request) -> web.Response:
@@ -720,6 +736,7 @@ def make_app(car: Car, token: str) -> web.Application:
     app.router.add_get("/api/models", models_list)
     app.router.add_post("/api/models", models_upload)
     app.router.add_post("/api/models/{name}/activate", models_activate)
+    app.router.add_delete("/api/models/{name}", models_delete)
     app.router.add_get("/api/calibration", calibration)
     app.router.add_get("/api/sim", sim_state)
     app.router.add_get("/api/sim/map.png", sim_map)

@@ -433,7 +433,21 @@ class Car:
         except UserError as exc:  # ModelError from validation, ModelBusy (code busy)
             raise Refused(getattr(exc, "code", None) or codes.BAD_MODEL, str(exc)) from None
         log.info("model %s uploaded", name)
+        if name == self.models.active:
+            # A new version of the model that drives: it drives from now on (validated just
+            # now, so this only loads it), never the old one under the new one's name.
+            await self.use_model(self.models.path(name))
         return name
+
+    async def delete_model(self, name: str) -> None:
+        """Delete an uploaded model; the shipped ones and the active one are refused."""
+        try:
+            await asyncio.to_thread(self.models.delete, name)
+        except OSError as exc:
+            raise Refused(
+                codes.STORAGE, f"could not delete {name}: {exc.strerror or exc}"
+            ) from None
+        log.info("model %s deleted", name)
 
     def _model_failed(self, code: str, exc: BaseException) -> None:
         reason = f"the model failed ({exc}): throttle neutral, manual mode"

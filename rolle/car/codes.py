@@ -18,6 +18,8 @@ ANOTHER_PILOT = "another_pilot"  # another connection holds control
 NO_MODEL = "no_model"  # autonomous mode needs an active model
 MODEL_NOT_FOUND = "model_not_found"
 BAD_MODEL = "bad_model"  # an upload or activation that fails validation
+MODEL_ACTIVE = "model_active"  # the active model cannot be deleted
+MODEL_SHIPPED = "model_shipped"  # a model shipped with RollE cannot be deleted
 CALIBRATING = "calibrating"  # a calibration request refused; the text says why
 STOP_LATCHED = "stop_latched"  # after a stop the throttle stays neutral until it is centred
 NOT_SIM = "not_sim"  # a simulator-only request on a real car
@@ -45,6 +47,8 @@ REFUSALS = (
     NO_MODEL,
     MODEL_NOT_FOUND,
     BAD_MODEL,
+    MODEL_ACTIVE,
+    MODEL_SHIPPED,
     CALIBRATING,
     STOP_LATCHED,
     NOT_SIM,
