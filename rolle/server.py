@@ -331,18 +331,38 @@ async def run_frame(request: web.Request) -> web.StreamResponse:
     return web.Response(body=jpeg, content_type="image/jpeg", headers=headers)
 
 
+def _idle_run(request: web.Request) -> str:
+    """The run named in the path, which must not be recording (its run.json is rewritten then)."""
+    run_id = _review_run(request)
+    if _car(request).runs.busy(run_id):
+        raise _Refusal(409, "busy", "that run is being recorded; stop recording first")
+    return run_id
+
+
 @_refusals
 async def run_set_excluded(request: web.Request) -> web.Response:
     run_id = _idle_run(request)
     body = await _json_object(request)
     if "ranges" not in body:
         return _fail(400, "bad_message", "the body needs 'ranges': [[first, last], ...]")
+    data_dir = _car(request).runs.data_dir
+    return await _change_excluded(review.set_excluded, data_dir, run_id, body["ranges"])
+
+
+@_refusals
+async def run_undo_excluded(request: web.Request) -> web.Response:
+    run_id = _idle_run(request)
+    return await _change_excluded(review.undo_excluded, _car(request).runs.data_dir, run_id)
+
+
+async def _change_excluded(change, *args) -> web.Response:
+    """A change of a run's exclusions (set or undo) in a thread, its refusals answered."""
     try:
-        result = await asyncio.to_thread(
-            review.set_excluded, car.runs.data_dir, run_id, body["ranges"]
-        )
+        result = await asyncio.to_thread(change, *args)
     except review.BadRanges as exc:
         return _fail(400, "bad_message", str(exc))
+    except review.NothingToUndo as exc:
+        return _fail(409, codes.NOTHING_TO_UNDO, str(exc))
     except UserError as exc:  # run.json unreadable: nothing written
         return _fail(507, "storage", str(exc))
     except OSError as exc:  # a full disk, a read-only data dir: run.json is as it was
@@ -731,6 +751,7 @@ def make_app(car: Car, token: str) -> web.Application:
     app.router.add_get("/api/runs/{id}/log", run_log)
     app.router.add_get("/api/runs/{id}/frames/{n}", run_frame)
     app.router.add_put("/api/runs/{id}/excluded", run_set_excluded)
+    app.router.add_post("/api/runs/{id}/excluded/undo", run_undo_excluded)
     app.router.add_post("/api/runs/{id}/score", run_score)
     app.router.add_get("/api/jobs/{job}", job_status)
     app.router.add_get("/api/models", models_list)

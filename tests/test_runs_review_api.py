@@ -204,7 +204,9 @@ async def test_exclusions_are_stored_merged_in_run_json_and_details_count_kept_f
     assert body["kept_frames"] == FRAMES - 15 - 21 and body["excluded_frames"] == 36
     meta = json.loads((run_dir / "run.json").read_text())
     assert meta["excluded"] == [[0, 14], [50, 70]]
-    assert {k: v for k, v in meta.items() if k != "excluded"} == before
+    # The exclusions and their undo history are all that changed in run.json.
+    assert meta["excluded_undo"] == [[]]
+    assert {k: v for k, v in meta.items() if k not in ("excluded", "excluded_undo")} == before
     info = json.loads((await get(daemon, "/api/runs/road"))[2])
     assert info["excluded"] == [[0, 14], [50, 70]]
     assert info["kept_frames"] == FRAMES - 36 and info["frames"] == FRAMES
@@ -487,3 +489,90 @@ async def test_the_log_is_gzipped_for_clients_that_take_it_and_plain_for_others(
     assert "Content-Encoding" not in plain[1] and packed[1]["Content-Encoding"] == "gzip"
     assert json.loads(packed[2]) == json.loads(plain[2])  # the client unpacked it
     assert int(packed[1]["Content-Length"]) < len(plain[2]) / 2
+
+
+# -- undo, kept with the run --
+
+
+async def post_undo(d, run_id):
+    async with d.session.post(f"{d.url}/api/runs/{run_id}/excluded/undo", headers=d.headers) as r:
+        return r.status, await r.json()
+
+
+async def test_undo_steps_back_through_the_changes_kept_in_run_json(daemon):
+    run_dir = road_run(daemon)
+    assert (await put_excluded(daemon, "road", {"ranges": [[0, 9]]}))[1]["undo"] == 1
+    assert (await put_excluded(daemon, "road", {"ranges": [[0, 9], [50, 59]]}))[1]["undo"] == 2
+    # The history is the run's, not a page's: the details of the run say how far Undo goes.
+    info = json.loads((await get(daemon, "/api/runs/road"))[2])
+    assert info["undo"] == 2
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert meta["excluded_undo"] == [[], [[0, 9]]]
+
+    status, body = await post_undo(daemon, "road")
+    assert status == 200 and body["excluded"] == [[0, 9]] and body["undo"] == 1
+    assert body["kept_frames"] == FRAMES - 10
+    status, body = await post_undo(daemon, "road")
+    assert status == 200 and body["excluded"] == [] and body["undo"] == 0
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert "excluded" not in meta and "excluded_undo" not in meta
+
+    before = (run_dir / "run.json").read_bytes()
+    status, body = await post_undo(daemon, "road")
+    assert status == 409 and body["code"] == "nothing_to_undo"
+    assert (run_dir / "run.json").read_bytes() == before
+
+
+async def test_the_same_exclusions_again_are_no_step_to_undo(daemon):
+    road_run(daemon)
+    await put_excluded(daemon, "road", {"ranges": [[5, 9]]})
+    status, body = await put_excluded(daemon, "road", {"ranges": [[5, 7], [8, 9]]})
+    assert status == 200 and body["undo"] == 1
+
+
+async def test_a_run_from_before_the_undo_history_keeps_working(daemon):
+    run_dir = road_run(daemon)
+    meta = json.loads((run_dir / "run.json").read_text())
+    meta["excluded"] = [[3, 4]]  # curated by an older RollE: no excluded_undo
+    (run_dir / "run.json").write_text(json.dumps(meta))
+    info = json.loads((await get(daemon, "/api/runs/road"))[2])
+    assert info["undo"] == 0 and info["excluded"] == [[3, 4]]
+    assert (await post_undo(daemon, "road"))[0] == 409
+    status, body = await put_excluded(daemon, "road", {"ranges": []})
+    assert status == 200 and body["undo"] == 1
+    assert (await post_undo(daemon, "road"))[1]["excluded"] == [[3, 4]]
+
+
+async def test_a_damaged_undo_history_is_skipped_not_trusted(daemon):
+    run_dir = road_run(daemon)
+    meta = json.loads((run_dir / "run.json").read_text())
+    meta["excluded_undo"] = [[[1, 2]], "junk", [[9, 3]], [[7, 8]]]
+    (run_dir / "run.json").write_text(json.dumps(meta))
+    info = json.loads((await get(daemon, "/api/runs/road"))[2])
+    assert info["undo"] == 2
+    assert (await post_undo(daemon, "road"))[1]["excluded"] == [[7, 8]]
+    assert (await post_undo(daemon, "road"))[1]["excluded"] == [[1, 2]]
+
+
+async def test_undo_while_the_run_records_is_409(daemon):
+    ws = await daemon.ws()
+    await ws.send_json({"type": "record", "on": True})
+    run_id = (await next_json(ws, "recording"))["run"]
+    await asyncio.sleep(0.3)
+    status, body = await post_undo(daemon, run_id)
+    assert status == 409 and body["code"] == "busy"
+    await ws.send_json({"type": "record", "on": False})
+    await wait_until(lambda: not daemon.daemon.recorder.busy(run_id), timeout=10)
+    await ws.close()
+
+
+def test_the_undo_history_is_bounded(tmp_path):
+    from rolle.pipeline import review
+
+    write_road_run(tmp_path, FRAMES, seed=3, run_id="road")
+    for i in range(review.MAX_UNDO + 20):
+        answer = review.set_excluded(tmp_path, "road", [[i % FRAMES, i % FRAMES]])
+    assert answer["undo"] == review.MAX_UNDO
+    meta = json.loads((tmp_path / "runs" / "road" / "run.json").read_text())
+    assert len(meta["excluded_undo"]) == review.MAX_UNDO
+    assert meta["excluded_undo"][-1] == [[review.MAX_UNDO + 18] * 2]

@@ -27,6 +27,7 @@ RECORDING_FAILED = "recording_failed"
 STORAGE = "storage"  # disk full, no file handles, a read-only data directory
 BUSY = "busy"  # would slow a car that drives, or touches a run being recorded
 NOT_FOUND = "not_found"
+NOTHING_TO_UNDO = "nothing_to_undo"  # a run's exclusions have no earlier state to go back to
 
 # -- failsafe notices: the car was stopped --
 STOP_PRESSED = "stop_pressed"
@@ -56,6 +57,7 @@ REFUSALS = (
     STORAGE,
     BUSY,
     NOT_FOUND,
+    NOTHING_TO_UNDO,
 )
 FAILSAFES = (
     STOP_PRESSED,

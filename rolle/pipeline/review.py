@@ -4,7 +4,8 @@ The page's run view reads a whole run's log at once (20,000 frames for ten minut
 at 32 fps), then asks for frames as the user scrubs. The parsed log is kept per run
 until its file changes, so scrubbing never reparses it. Exclusions are written to
 run.json (`"excluded": [[first, last], ...]`, inclusive frame numbers); nothing is
-ever deleted.
+ever deleted. Each change keeps the exclusions it replaced in run.json's
+`"excluded_undo"` (oldest first), so Undo works after the run is reopened, on any page.
 """
 
 from __future__ import annotations
@@ -18,16 +19,20 @@ from pathlib import Path
 
 from rolle.errors import UserError
 from rolle.pipeline.runreader import (
+    UNDO_KEY,
     Columns,
     RunError,
     excluded_count,
+    excluded_ranges,
     merge_ranges,
     parse_columns,
+    undo_history,
 )
 from rolle.pipeline.runstore import run_path
 from rolle.pipeline.runwriter import write_json_atomic
 
 MAX_RANGES = 10_000  # far more than a person selects; a bound on what a request may ask
+MAX_UNDO = 100  # steps kept; and at most MAX_RANGES ranges in them all together
 _CACHED_RUNS = 4
 
 
@@ -37,6 +42,10 @@ class FrameNotFound(KeyError):
 
 class BadRanges(UserError, ValueError):
     """Exclusions that are not [first, last] frame pairs inside the run; one line for the user."""
+
+
+class NothingToUndo(UserError):
+    """Undo asked of a run whose exclusions have no earlier state kept."""
 
 
 @dataclass
@@ -160,6 +169,8 @@ def check_ranges(raw, first: int | None, last: int | None) -> list[tuple[int, in
 
 def set_excluded(data_dir: Path, run_id: str, raw) -> dict:
     """Validate and store a run's exclusions in run.json; returns them with the kept count.
+    The exclusions they replace go on the run's undo history (a change to the same
+    exclusions is no step).
 
     The caller makes sure the run is not being recorded: the recorder rewrites run.json
     when a run ends.
@@ -169,17 +180,55 @@ def set_excluded(data_dir: Path, run_id: str, raw) -> dict:
     meta_path = run_path(data_dir, run_id) / "run.json"
     with _meta_lock:
         meta = _read_meta(meta_path, run_id)
-        if ranges:
-            meta["excluded"] = [list(r) for r in ranges]
-        else:
-            meta.pop("excluded", None)
+        history = undo_history(meta)
+        try:
+            before = excluded_ranges(meta)
+        except RunError:  # exclusions written by hand and unreadable: nothing to go back to
+            before = None
+        if before is not None and before != ranges:
+            history.append([list(r) for r in before])
+        _store(meta, ranges, history)
         write_json_atomic(meta_path, meta)
+    return _answer(log, ranges, history)
+
+
+def undo_excluded(data_dir: Path, run_id: str) -> dict:
+    """Put back the exclusions the last change replaced (NothingToUndo without one)."""
+    log = run_log(data_dir, run_id)
+    meta_path = run_path(data_dir, run_id) / "run.json"
+    with _meta_lock:
+        meta = _read_meta(meta_path, run_id)
+        history = undo_history(meta)
+        if not history:
+            raise NothingToUndo(f"run {run_id}: there is no change of its exclusions to undo")
+        ranges = check_ranges(history.pop(), log.first, log.last)
+        _store(meta, ranges, history)
+        write_json_atomic(meta_path, meta)
+    return _answer(log, ranges, history)
+
+
+def _store(meta: dict, ranges: list[tuple[int, int]], history: list[list]) -> None:
+    if ranges:
+        meta["excluded"] = [list(r) for r in ranges]
+    else:
+        meta.pop("excluded", None)
+    del history[: max(0, len(history) - MAX_UNDO)]
+    while history and sum(len(step) for step in history) > MAX_RANGES:
+        del history[0]
+    if history:
+        meta[UNDO_KEY] = history
+    else:
+        meta.pop(UNDO_KEY, None)
+
+
+def _answer(log: RunLog, ranges: list[tuple[int, int]], history: list[list]) -> dict:
     excluded = excluded_count(ranges, log.frames)
     return {
         "excluded": [list(r) for r in ranges],
         "frames": len(log.frames),
         "kept_frames": len(log.frames) - excluded,
         "excluded_frames": excluded,
+        "undo": len(history),
     }
 
 

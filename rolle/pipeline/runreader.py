@@ -371,6 +371,24 @@ def excluded_ranges(meta: dict, source: str = "run.json") -> list[tuple[int, int
     return merge_ranges(raw)
 
 
+UNDO_KEY = "excluded_undo"  # run.json: the exclusions each change replaced, oldest first
+
+
+def undo_history(meta: dict) -> list[list[list[int]]]:
+    """The run's undo history of its exclusions (run.json `excluded_undo`): well-formed
+    steps only, oldest first. A run from before the history existed has none."""
+    raw = meta.get(UNDO_KEY)
+    if not isinstance(raw, list):
+        return []
+    steps = []
+    for step in raw:
+        try:
+            steps.append([list(r) for r in excluded_ranges({"excluded": step})])
+        except RunError:
+            continue
+    return steps
+
+
 def is_excluded(ranges: list[tuple[int, int]], frame: int) -> bool:
     """Whether `frame` lies in one of the merged, sorted inclusive `ranges`."""
     i = bisect.bisect_right(ranges, (frame, math.inf)) - 1

@@ -20,6 +20,7 @@ from rolle.pipeline.runreader import (
     is_excluded,
     open_run,
     steering_histogram,
+    undo_history,
 )
 from rolle.pipeline.runwriter import valid_run_id, write_json_atomic
 
@@ -166,6 +167,7 @@ def details(data_dir: Path, run_id: str, active: bool = False) -> dict:
             # Counts of the kept frames by who steered: the share of corrections (takeover).
             modes=modes,
             predicted_frames=sum(s.predicted is not None for s in run.samples),
+            undo=len(undo_history(run.meta)),  # steps Undo can go back (run.json excluded_undo)
             histogram=steering_histogram(steer),
             steering_mean=round(sum(steer) / len(steer), 4) if kept else None,
             throttle_mean=round(sum(throttle) / len(throttle), 4) if kept else None,
