@@ -41,7 +41,7 @@ def model_file(tmp_path_factory):
 
 
 @contextlib.asynccontextmanager
-async def run_view(start_daemon, browser, make_run=None, models=()):
+async def run_view(start_daemon, browser, make_run=None, models=(), device=None):
     """The daemon with one run ('road'), the page opened, the run opened in the run view."""
     async with start_daemon(camera={"source": "pattern"}) as d:
         data = d.daemon.data_dir
@@ -49,7 +49,7 @@ async def run_view(start_daemon, browser, make_run=None, models=()):
         for m in models:
             (data / "models").mkdir(parents=True, exist_ok=True)
             shutil.copy(m, data / "models" / m.name)
-        ctx = await browser.new_context(viewport=DESKTOP)
+        ctx = await browser.new_context(**(device or {"viewport": DESKTOP}))
         try:
             page = await ctx.new_page()
             log = ConsoleLog()
@@ -58,19 +58,23 @@ async def run_view(start_daemon, browser, make_run=None, models=()):
             await page.wait_for_function(
                 "document.getElementById('link').classList.contains('pill-up')", timeout=10_000
             )
-            await page.get_by_role("button", name="Open run road").click()
-            await page.wait_for_function(
-                "document.getElementById('runview').dataset.state === 'ready'"
-                " && document.getElementById('runview').dataset.details === '1'",
-                timeout=10_000,
-            )
-            # The page may draw a neighbour that arrived first while frame 0 is on its way
-            # (it shows the nearest cached frame rather than nothing): wait for the exact one.
-            await eventually(lambda: _frame_is(page, 0), what="the first frame drawn")
+            await open_run(page)
             yield d, page
             assert log.unexpected() == [], "console errors on the page"
         finally:
             await ctx.close()
+
+
+async def open_run(page, run_id: str = "road") -> None:
+    await page.get_by_role("button", name=f"Open run {run_id}").click()
+    await page.wait_for_function(
+        "document.getElementById('runview').dataset.state === 'ready'"
+        " && document.getElementById('runview').dataset.details === '1'",
+        timeout=10_000,
+    )
+    # The page may draw a neighbour that arrived first while frame 0 is on its way
+    # (it shows the nearest cached frame rather than nothing): wait for the exact one.
+    await eventually(lambda: _frame_is(page, 0), what="the first frame drawn")
 
 
 async def state(page) -> dict:
@@ -94,6 +98,7 @@ def meta(d) -> dict:
 
 
 async def drag_on_curves(page, start: float, end: float) -> None:
+    await page.locator(".rv-curves").scroll_into_view_if_needed()  # the mouse acts on the screen
     box = await page.locator(".rv-curves").bounding_box()
     y = box["y"] + box["height"] / 2
     await page.mouse.move(box["x"] + box["width"] * start, y)
@@ -342,3 +347,191 @@ async def colour_pixels(page, rgb, tolerance: int = 40) -> int:
         }""",
         [*rgb, tolerance],
     )
+
+
+# -- curation that is hard to get wrong --
+
+LONG = 2958  # the newcomer's run: 92 s at 32 fps
+PHONE = {
+    "viewport": {"width": 390, "height": 844},
+    "device_scale_factor": 2,
+    "is_mobile": True,
+    "has_touch": True,
+}
+WIDE = {"viewport": {"width": 1366, "height": 900}}
+SIZES = pytest.mark.parametrize("device", [PHONE, WIDE], ids=["390x844", "1366x900"])
+
+
+def long_run(root):
+    """A run of LONG frames, written fast (tiny frames): the steering a slow sine."""
+    w = RunWriter.create(root, run_meta(Config(), "test"), fsync=False, run_id="road")
+    img = np.full((48, 64, 3), 90, np.uint8)
+    for i in range(LONG):
+        w.write(1000.0 + i / 32, img, float(np.sin(i / 60)), 0.3, "manual")
+    w.close()
+
+
+async def answer_dialog(page, title: str, button: str) -> None:
+    dialog = page.locator("#confirm")
+    await expect(dialog).to_be_visible()
+    await expect(page.locator("#confirm-title")).to_have_text(title)
+    await dialog.get_by_role("button", name=button).click()
+    await expect(dialog).to_be_hidden()
+
+
+async def step_to(page, frame: int) -> None:
+    await page.locator("#runview").focus()
+    await page.keyboard.press("Home")
+    for _ in range(frame // 10):
+        await page.keyboard.press("Shift+ArrowRight")
+    for _ in range(frame % 10):
+        await page.keyboard.press("ArrowRight")
+    assert await cursor(page) == frame
+
+
+async def test_a_trim_end_before_the_trim_start_is_offered_swapped_never_done_silently(
+    start_daemon, browser
+):
+    async with run_view(start_daemon, browser) as (d, page):
+        await step_to(page, 200)
+        await page.get_by_role("button", name="Trim start").click()
+        await eventually(lambda: meta(d).get("excluded") == [[0, 199]], what="start trimmed")
+        await step_to(page, 50)  # before the start: a trim end here would leave out every frame
+        await page.get_by_role("button", name="Trim end").click()
+        await answer_dialog(page, "Trim end before the trim start?", "Cancel")
+        await expect(page.locator(".rv-msg")).to_contain_text("Not changed")
+        assert meta(d)["excluded"] == [[0, 199]]
+        await page.get_by_role("button", name="Trim end").click()
+        await answer_dialog(page, "Trim end before the trim start?", "Swap: keep 50–200")
+        await eventually(
+            lambda: meta(d).get("excluded") == [[0, 49], [201, FRAMES - 1]], what="trims swapped"
+        )
+        await expect(page.locator(".rv-summary")).to_contain_text("151 kept")
+
+
+async def test_a_trim_start_after_the_trim_end_is_offered_swapped(start_daemon, browser):
+    async with run_view(start_daemon, browser) as (d, page):
+        await step_to(page, 250)
+        await page.get_by_role("button", name="Trim end").click()
+        await eventually(lambda: meta(d).get("excluded") == [[251, FRAMES - 1]], what="end")
+        await step_to(page, 300)
+        await page.get_by_role("button", name="Trim start").click()
+        await answer_dialog(page, "Trim start after the trim end?", "Swap: keep 250–300")
+        await eventually(
+            lambda: meta(d).get("excluded") == [[0, 249], [301, FRAMES - 1]], what="swapped"
+        )
+
+
+async def test_leaving_out_more_than_half_the_run_is_asked_first(start_daemon, browser):
+    async with run_view(start_daemon, browser) as (d, page):
+        await drag_on_curves(page, 0.05, 0.9)
+        await page.get_by_role("button", name="Exclude selection").click()
+        await answer_dialog(page, "Leave out most of this run?", "Cancel")
+        await page.wait_for_timeout(300)
+        assert "excluded" not in meta(d)
+        await page.get_by_role("button", name="Exclude selection").click()
+        dialog_ok = page.locator("#confirm-ok")
+        await expect(dialog_ok).to_contain_text("Leave out")
+        await dialog_ok.click()
+        await eventually(lambda: "excluded" in meta(d), what="excluded after the answer")
+        ((a, b),) = meta(d)["excluded"]
+        assert b - a + 1 > FRAMES / 2
+        # Trimming a few more frames off a run already mostly excluded adds little: no question.
+        await step_to(page, 5)
+        await page.get_by_role("button", name="Trim start").click()
+        await eventually(lambda: meta(d)["excluded"][0] == [0, 4], what="trim")
+
+
+@SIZES
+async def test_an_edge_to_edge_drag_selects_exactly_every_frame(start_daemon, browser, device):
+    async with run_view(start_daemon, browser, make_run=long_run, device=device) as (d, page):
+        curves = page.locator(".rv-curves")
+        await curves.scroll_into_view_if_needed()
+        box = await curves.bounding_box()
+        y = box["y"] + box["height"] / 2
+        # From the first pixel inside the border to the last one, and on past the edge.
+        await page.mouse.move(box["x"] + 1.2, y)
+        await page.mouse.down()
+        for k in range(1, 21):
+            await page.mouse.move(box["x"] + 1.2 + (box["width"] - 2.4) * k / 20, y)
+        await page.mouse.move(box["x"] + box["width"] + 30, y)
+        await page.mouse.up()
+        assert (await state(page))["selection"] == f"0-{LONG - 1}"
+        await page.get_by_role("button", name="Exclude selection").click()
+        await answer_dialog(page, "Leave out most of this run?", f"Leave out {LONG} frames")
+        await eventually(lambda: meta(d).get("excluded") == [[0, LONG - 1]], what="all excluded")
+
+        # And back: the same drag the other way, Include: nothing stays excluded.
+        await curves.scroll_into_view_if_needed()
+        box = await curves.bounding_box()
+        y = box["y"] + box["height"] / 2
+        await page.mouse.move(box["x"] + box["width"] - 1.2, y)
+        await page.mouse.down()
+        for k in range(1, 21):
+            await page.mouse.move(box["x"] + box["width"] - 1.2 - (box["width"] - 2.4) * k / 20, y)
+        await page.mouse.up()
+        assert (await state(page))["selection"] == f"0-{LONG - 1}"
+        await page.get_by_role("button", name="Include selection").click()
+        await eventually(lambda: "excluded" not in meta(d), what="every frame kept again")
+
+
+async def test_undo_is_kept_with_the_run_through_reopening_and_a_reload(start_daemon, browser):
+    async with run_view(start_daemon, browser) as (d, page):
+        undo = page.get_by_role("button", name="Undo")
+        await expect(undo).to_be_disabled()
+        await drag_on_curves(page, 0.25, 0.3)
+        await page.get_by_role("button", name="Exclude selection").click()
+        await eventually(lambda: "excluded" in meta(d), what="first change")
+        first = meta(d)["excluded"]
+        await step_to(page, 390)
+        await page.get_by_role("button", name="Trim end").click()
+        await eventually(lambda: len(meta(d)["excluded"]) == 2, what="second change")
+
+        await page.get_by_role("button", name="Close the run view").click()
+        await open_run(page)
+        await expect(undo).to_be_enabled()
+        await undo.click()
+        await eventually(lambda: meta(d).get("excluded") == first, what="undone after reopening")
+
+        await page.reload()
+        await open_run(page)
+        await undo.click()
+        await eventually(lambda: "excluded" not in meta(d), what="undone after a reload")
+        await expect(undo).to_be_disabled()
+        await expect(page.locator(".rv-summary")).to_contain_text(f"{FRAMES} kept, 0 excluded")
+
+
+@SIZES
+async def test_the_scrubber_spans_the_run_view_and_fine_mode_is_one_frame_a_pixel(
+    start_daemon, browser, device
+):
+    async with run_view(start_daemon, browser, make_run=long_run, device=device) as (_d, page):
+        scrub = page.locator(".rv-scrub")
+        width = (await scrub.bounding_box())["width"]
+        inner = await page.evaluate(
+            "(() => { const r = document.getElementById('runview'); const s = getComputedStyle(r);"
+            " return r.clientWidth - parseFloat(s.paddingLeft) - parseFloat(s.paddingRight); })()"
+        )
+        assert width >= inner - 2, f"the scrubber is {width:.0f} px of the view's {inner:.0f}"
+        assert (await state(page))["scrub"] == f"0-{LONG - 1}"
+
+        await step_to(page, 1500)
+        await page.get_by_role("button", name="Fine").click()
+        lo, hi = (int(v) for v in (await state(page))["scrub"].split("-"))
+        assert lo <= 1500 <= hi and hi - lo + 1 <= width + 1  # at most one frame a pixel
+        await expect(page.locator(".rv-scrub-span")).to_have_text(f"frames {lo}–{hi}")
+        # Dragging the thumb by 10 px moves about 10 frames, not 2958 / width * 10.
+        box = await scrub.bounding_box()
+        y = box["y"] + box["height"] / 2
+        x0 = box["x"] + box["width"] / 2
+        await page.mouse.move(x0, y)
+        await page.mouse.down()
+        await page.mouse.move(x0 + 10, y)
+        await page.mouse.up()
+        moved = await cursor(page) - 1500
+        assert 0 < moved <= 14, moved
+        await page.get_by_role("button", name="Next frame").click()
+        assert await cursor(page) == 1500 + moved + 1
+        await page.get_by_role("button", name="Previous frame").click()
+        assert await cursor(page) == 1500 + moved
+        await screenshot(page, f"23-runview-fine-{device['viewport']['width']}", full_page=True)

@@ -7,7 +7,7 @@
 // after the exclusions change. Its keys (arrows step, Space plays) work only while the view
 // has focus, and never reach the page's driving keys.
 
-import { api, el } from "./panels.js";
+import { api, confirmDialog, el } from "./panels.js";
 
 const SPEEDS = [1, 2, 4];
 const PREFETCH_BEHIND = 8;
@@ -140,7 +140,6 @@ export class RunView {
     this.playing = false;
     this.speed = 1;
     this.excluded = [];
-    this.undo = [];
     this.curating = Promise.resolve(); // the curation edit in flight, if any
     this.selection = null; // [first index, last index] into the log's columns
     this.score = null; // the job's result
@@ -188,6 +187,21 @@ export class RunView {
     this.scrub = el("input", { type: "range", class: "rv-scrub", min: 0, max: 0, value: 0, step: 1 });
     this.scrub.setAttribute("aria-label", "Frame");
     this.scrub.addEventListener("input", () => this.seek(Number(this.scrub.value), { fromScrubber: true }));
+    // In fine mode a drag let go at the window's edge moves the window on: drag again to go on.
+    this.scrub.addEventListener("change", () => {
+      if (this.fine && (this.cursor <= Number(this.scrub.min) || this.cursor >= Number(this.scrub.max))) this.scrubWindow(true);
+    });
+    // Fine: the scrubber spans one frame a pixel around the cursor, for a long run on a
+    // narrow screen; the step buttons move one frame (the keys' work, for a touch screen).
+    this.fine = false;
+    this.fineButton = el("button", { type: "button", class: "seg small rv-fine", text: "Fine", onclick: () => this.setFine(!this.fine) });
+    this.fineButton.setAttribute("aria-pressed", "false");
+    this.fineButton.title = "Scrub frame by frame around the cursor";
+    this.prevButton = el("button", { type: "button", class: "small rv-step", text: "‹", onclick: () => this.seek(this.cursor - 1) });
+    this.prevButton.setAttribute("aria-label", "Previous frame");
+    this.nextButton = el("button", { type: "button", class: "small rv-step", text: "›", onclick: () => this.seek(this.cursor + 1) });
+    this.nextButton.setAttribute("aria-label", "Next frame");
+    this.scrubSpan = el("span", { class: "rv-scrub-span muted" });
 
     this.curves = el("canvas", { class: "rv-curves" });
     this.curves.setAttribute("role", "img");
@@ -241,7 +255,16 @@ export class RunView {
           el("div", { class: "rv-scorebox" }, el("div", { class: "rv-scorerow" }, this.modelSelect, this.scoreButton), this.progress, this.scoreText, this.moments),
         ),
       ),
-      el("div", { class: "rv-transport" }, this.play, el("div", { class: "row rv-speeds", role: "group", "aria-label": "Speed" }, ...this.speedButtons), this.scrub),
+      el(
+        "div",
+        { class: "rv-transport" },
+        this.play,
+        el("div", { class: "row rv-speeds", role: "group", "aria-label": "Speed" }, ...this.speedButtons),
+        el("div", { class: "row rv-steps" }, this.prevButton, this.nextButton),
+        this.fineButton,
+        this.scrubSpan,
+      ),
+      this.scrub,
       this.curves,
       legend,
       el("div", { class: "rv-curate" }, this.excludeButton, this.includeButton, this.trimStart, this.trimEnd, this.undoButton),
@@ -266,7 +289,7 @@ export class RunView {
   async open(id) {
     const gen = ++this.generation;
     this.stopPlaying();
-    Object.assign(this, { id, log: null, score: null, undo: [], selection: null, drawnFrame: null, cursor: 0, freshest: null });
+    Object.assign(this, { id, log: null, score: null, info: null, selection: null, drawnFrame: null, cursor: 0, freshest: null });
     this.root.hidden = false;
     this.root.dataset.run = id;
     this.root.dataset.state = "loading";
@@ -303,8 +326,7 @@ export class RunView {
     this.t0 = log.timestamp[0] ?? 0;
     this.stride = Math.max(1, Math.ceil(log.frame.length / SPARSE_FRAMES));
     this.lastWanted = null;
-    this.scrub.max = String(Math.max(0, log.frame.length - 1));
-    this.scrub.value = "0";
+    this.setFine(false);
     if (log.error) this.say(log.error, "error");
     this.root.dataset.state = "ready";
     this.root.dataset.frames = String(log.frame.length);
@@ -362,11 +384,42 @@ export class RunView {
   seek(i, { fromScrubber = false } = {}) {
     if (!this.log || !this.count) return;
     this.cursor = Math.max(0, Math.min(this.count - 1, Math.round(i)));
-    if (!fromScrubber) this.scrub.value = String(this.cursor);
+    if (!fromScrubber) this.showCursor();
     if (this.playing) this.playT = this.log.timestamp[this.cursor] - this.t0;
     this.prefetch();
     this.readouts();
     this.requestRender();
+  }
+
+  // The scrubber's range: the whole run, or in fine mode one frame a pixel around the cursor.
+  setFine(on) {
+    this.fine = on && this.count > 1;
+    this.fineButton.setAttribute("aria-pressed", String(this.fine));
+    this.scrubWindow(true);
+  }
+
+  scrubWindow(recentre) {
+    const n = this.count;
+    let lo = 0;
+    let hi = Math.max(0, n - 1);
+    if (this.fine) {
+      const span = Math.min(n, Math.max(20, Math.round(this.scrub.clientWidth || 300)));
+      lo = Number(this.scrub.min);
+      if (recentre || this.cursor < lo || this.cursor > lo + span - 1) lo = this.cursor - Math.floor(span / 2);
+      lo = Math.max(0, Math.min(n - span, lo));
+      hi = lo + span - 1;
+    }
+    this.scrub.min = String(lo);
+    this.scrub.max = String(hi);
+    this.scrub.value = String(this.cursor);
+    this.root.dataset.scrub = `${lo}-${hi}`;
+    this.scrubSpan.textContent = this.fine && this.log ? `frames ${this.log.frame[lo]}–${this.log.frame[hi]}` : "";
+  }
+
+  // The scrubber follows the cursor; in fine mode its window moves when the cursor leaves it.
+  showCursor() {
+    if (this.fine && (this.cursor < Number(this.scrub.min) || this.cursor > Number(this.scrub.max))) this.scrubWindow(true);
+    else this.scrub.value = String(this.cursor);
   }
 
   prefetch() {
@@ -440,7 +493,7 @@ export class RunView {
       const i = this.indexAt(this.playT + this.t0);
       if (i !== this.cursor) {
         this.cursor = i;
-        this.scrub.value = String(i);
+        this.showCursor();
         this.prefetch();
         this.readouts();
         this.requestRender();
@@ -528,17 +581,31 @@ export class RunView {
       c.height = h;
     }
     this.background = null;
+    if (this.fine) this.scrubWindow(false); // a pixel is still one frame
     this.requestRender();
   }
 
+  // Frame index i owns the slot [xOf(i), xOf(i + 1)) of the curves (canvas pixels): the
+  // same columns the curves are drawn in, so what is shown under a pixel is what it selects.
   xOf(i) {
-    return this.count > 1 ? (i / (this.count - 1)) * this.curves.width : 0;
+    return this.count ? (i / this.count) * this.curves.width : 0;
+  }
+
+  // The frame indexes under the screen column at clientX (several when the run has more
+  // frames than the curves have pixels). Beyond either edge: the first or last column.
+  spanAt(clientX) {
+    const c = this.curves;
+    const left = c.getBoundingClientRect().left + c.clientLeft; // inside the border
+    const width = Math.max(1, c.clientWidth);
+    const col = Math.max(0, Math.min(width - 1, Math.floor(clientX - left)));
+    const n = this.count;
+    const lo = Math.min(n - 1, Math.floor((col * n) / width));
+    return [lo, Math.max(lo, Math.min(n - 1, Math.ceil(((col + 1) * n) / width) - 1))];
   }
 
   indexOfX(clientX) {
-    const rect = this.curves.getBoundingClientRect();
-    const share = Math.max(0, Math.min(1, (clientX - rect.left) / Math.max(1, rect.width)));
-    return Math.round(share * (this.count - 1));
+    const [lo, hi] = this.spanAt(clientX);
+    return Math.round((lo + hi) / 2);
   }
 
   // Bands, curves and exclusions change rarely: they are drawn once into an offscreen canvas.
@@ -561,7 +628,7 @@ export class RunView {
         const color = COLORS[L.mode[start]];
         if (color) {
           g.fillStyle = color;
-          g.fillRect(this.xOf(start), 0, Math.max(1, this.xOf(i - 1) - this.xOf(start) + 1), h);
+          g.fillRect(this.xOf(start), 0, Math.max(1, this.xOf(i) - this.xOf(start)), h);
         }
         start = i;
       }
@@ -589,7 +656,7 @@ export class RunView {
     for (const [a, b] of this.excluded) {
       const ia = frameIndex.get(a) ?? this.nearestIndex(a);
       const ib = frameIndex.get(b) ?? this.nearestIndex(b);
-      g.fillRect(this.xOf(ia), 0, Math.max(2, this.xOf(ib) - this.xOf(ia) + 1), h);
+      g.fillRect(this.xOf(ia), 0, Math.max(2, this.xOf(ib + 1) - this.xOf(ia)), h);
     }
     this.background = bg;
   }
@@ -625,8 +692,9 @@ export class RunView {
           pen = false;
           continue;
         }
-        if (pen) g.lineTo(this.xOf(i), y(v));
-        else g.moveTo(this.xOf(i), y(v));
+        const x = this.xOf(i + 0.5);
+        if (pen) g.lineTo(x, y(v));
+        else g.moveTo(x, y(v));
         pen = true;
       }
     } else {
@@ -665,9 +733,9 @@ export class RunView {
     if (this.selection) {
       const [a, b] = this.selection;
       g.fillStyle = COLORS.selection;
-      g.fillRect(this.xOf(a), 0, Math.max(2, this.xOf(b) - this.xOf(a)), c.height);
+      g.fillRect(this.xOf(a), 0, Math.max(2, this.xOf(b + 1) - this.xOf(a)), c.height);
     }
-    const x = Math.round(this.xOf(this.cursor)) + 0.5;
+    const x = Math.round(this.xOf(this.cursor + 0.5)) + 0.5;
     g.strokeStyle = COLORS.cursor;
     g.lineWidth = Math.max(1, window.devicePixelRatio || 1);
     g.beginPath();
@@ -682,7 +750,7 @@ export class RunView {
   press(e) {
     if (!this.log || e.button !== 0) return;
     this.curves.setPointerCapture(e.pointerId);
-    this.pressed = { x: e.clientX, index: this.indexOfX(e.clientX), dragging: false };
+    this.pressed = { x: e.clientX, span: this.spanAt(e.clientX), dragging: false };
   }
 
   drag(e) {
@@ -690,8 +758,8 @@ export class RunView {
     if (!p) return;
     if (!p.dragging && Math.abs(e.clientX - p.x) < DRAG_PX) return;
     p.dragging = true;
-    const i = this.indexOfX(e.clientX);
-    this.selection = [Math.min(p.index, i), Math.max(p.index, i)];
+    const [lo, hi] = this.spanAt(e.clientX);
+    this.selection = [Math.min(p.span[0], lo), Math.max(p.span[1], hi)];
     this.root.dataset.selection = this.selectionFrames().join("-");
     this.requestRender();
   }
@@ -719,7 +787,8 @@ export class RunView {
     this.requestRender();
   }
 
-  // -- curation: every change is a PUT of the whole list, so undo is a PUT of the last one --
+  // -- curation: every change is a PUT of the whole list; the car keeps the undo history --
+  // in the run's run.json, so Undo works after the run is reopened, and on any page.
 
   // Edits run one after another, each built from the answer to the one before: two quick
   // clicks (Trim start, then Trim end) must not both start from the same old list.
@@ -729,14 +798,59 @@ export class RunView {
     return next;
   }
 
-  async setExcluded(ranges, note) {
-    const before = this.excluded;
-    try {
-      const res = await api(`/api/runs/${encodeURIComponent(this.id)}/excluded`, {
+  // How many of the run's frames the ranges cover.
+  coveredFrames(ranges) {
+    const f = this.log.frame;
+    const below = (v) => {
+      let lo = 0;
+      let hi = f.length;
+      while (lo < hi) {
+        const mid = (lo + hi) >> 1;
+        if (f[mid] < v) lo = mid + 1;
+        else hi = mid;
+      }
+      return lo;
+    };
+    return ranges.reduce((sum, [a, b]) => sum + Math.max(0, below(b + 1) - below(a)), 0);
+  }
+
+  // A change that leaves out more than half the run is asked about first: a slip (a trim at
+  // the wrong end, a selection across the whole run) must never pass silently. Once that
+  // was confirmed, a smaller change on top is not asked again.
+  async mayExclude(ranges) {
+    const total = this.count;
+    const after = this.coveredFrames(ranges);
+    const before = this.coveredFrames(this.excluded);
+    const added = after - before;
+    if (added <= 0 || after * 2 <= total) return true;
+    if (before * 2 > total && added * 2 <= total) return true;
+    const kept = total - after;
+    return confirmDialog(
+      "Leave out most of this run?",
+      `This change leaves out ${after} of the run's ${total} frames: only ${kept} would be kept for training. Undo takes it back.`,
+      `Leave out ${after} frames`,
+    );
+  }
+
+  async setExcluded(ranges, note, { asked = false } = {}) {
+    if (!asked && !(await this.mayExclude(ranges))) {
+      this.say("Not changed.");
+      return false;
+    }
+    return this.changed(
+      api(`/api/runs/${encodeURIComponent(this.id)}/excluded`, {
         method: "PUT",
         headers: { "Content-Type": "application/json" },
         body: JSON.stringify({ ranges }),
-      });
+      }),
+      note,
+    );
+  }
+
+  // The car's answer to a change (its exclusions, counts and undo steps), shown everywhere.
+  async changed(request, note) {
+    try {
+      const res = await request;
       this.excluded = res.excluded;
       this.info = { ...this.info, ...res };
       this.edits += 1;
@@ -747,56 +861,79 @@ export class RunView {
       this.requestRender();
       this.say(note);
       document.dispatchEvent(new CustomEvent("rolle:run-changed", { detail: { id: this.id } }));
-      return before;
+      return true;
     } catch (err) {
       this.say(`Not changed: ${err.message}`, "error");
-      return null;
+      return false;
     }
   }
 
   async excludeSelection() {
     const sel = this.selectionFrames();
     if (!sel) return;
-    const before = await this.setExcluded(mergeRanges([...this.excluded, sel]), `Excluded frames ${sel[0]}–${sel[1]}.`);
-    if (before) {
-      this.undo.push(before);
-      this.clearSelection();
-    }
+    if (await this.setExcluded(mergeRanges([...this.excluded, sel]), `Excluded frames ${sel[0]}–${sel[1]}.`)) this.clearSelection();
   }
 
   async includeSelection() {
     const sel = this.selectionFrames();
     if (!sel) return;
-    const before = await this.setExcluded(subtractRange(this.excluded, sel), `Frames ${sel[0]}–${sel[1]} are kept again.`);
-    if (before) {
-      this.undo.push(before);
-      this.clearSelection();
-    }
+    if (await this.setExcluded(subtractRange(this.excluded, sel), `Frames ${sel[0]}–${sel[1]} are kept again.`)) this.clearSelection();
   }
 
+  // Trim start leaves out the frames before the cursor, Trim end the frames after it. A
+  // trim on the wrong side of the other one (the end before the start) would leave out the
+  // whole run: it is offered swapped instead, and changes nothing unless confirmed.
   async trim(which, at = this.cursor) {
     const f = this.log.frame;
+    const first = f[0];
+    const last = f[f.length - 1];
     const here = f[at];
-    const range = which === "start" ? [f[0], here - 1] : [here + 1, f[f.length - 1]];
+    const range = which === "start" ? [first, here - 1] : [here + 1, last];
     if (range[0] > range[1]) return;
+    const head = this.excluded.find(([a]) => a === first); // the trimmed start, if any
+    const tail = this.excluded.find(([, b]) => b === last); // the trimmed end
+    if (which === "end" && head && here <= head[1]) return this.swapTrims(here, head[1] + 1, head, "end");
+    if (which === "start" && tail && here >= tail[0]) return this.swapTrims(tail[0] - 1, here, tail, "start");
     const text = which === "start" ? `Trimmed the start: frames before ${here} excluded.` : `Trimmed the end: frames after ${here} excluded.`;
-    const before = await this.setExcluded(mergeRanges([...this.excluded, range]), text);
-    if (before) this.undo.push(before);
+    await this.setExcluded(mergeRanges([...this.excluded, range]), text);
+  }
+
+  // Keep frames `from`..`to` (the two trims the right way round) in place of the old trim.
+  async swapTrims(from, to, old, which) {
+    const f = this.log.frame;
+    const ends = [[f[0], from - 1], [to + 1, f[f.length - 1]]].filter(([a, b]) => a <= b);
+    const ranges = mergeRanges([...subtractRange(this.excluded, old), ...ends]);
+    const kept = this.count - this.coveredFrames(ranges);
+    const [title, where] = which === "end"
+      ? ["Trim end before the trim start?", `Frame ${from} is before the trimmed start (frame ${to})`]
+      : ["Trim start after the trim end?", `Frame ${to} is after the trimmed end (frame ${from})`];
+    const ok = await confirmDialog(
+      title,
+      `${where}: trimming here would leave out the whole run. Swap the two instead and keep frames ${from}–${to} (${kept} frames)?`,
+      `Swap: keep ${from}–${to}`,
+    );
+    if (!ok) {
+      this.say(`Not changed: the trim end must come after the trim start (here frames ${from}–${to} would be kept).`);
+      return;
+    }
+    await this.setExcluded(ranges, `Trims swapped: frames ${from}–${to} kept.`, { asked: true });
   }
 
   async undoLast() {
-    if (!this.undo.length) return;
-    const previous = this.undo[this.undo.length - 1];
-    if (await this.setExcluded(previous, "Undone.")) this.undo.pop();
+    if (!this.info?.undo) return;
+    await this.changed(api(`/api/runs/${encodeURIComponent(this.id)}/excluded/undo`, { method: "POST" }), "Undone.");
   }
 
   updateButtons() {
     const has = !!this.selection;
     this.excludeButton.disabled = !has;
     this.includeButton.disabled = !has || !this.excluded.length;
-    this.undoButton.disabled = !this.undo.length;
+    this.undoButton.disabled = !this.info?.undo;
+    this.undoButton.title = this.info?.undo ? `${this.info.undo} step${this.info.undo === 1 ? "" : "s"} to undo, kept with the run` : "Nothing to undo";
     this.trimStart.disabled = !this.count || this.cursor === 0;
     this.trimEnd.disabled = !this.count || this.cursor >= this.count - 1;
+    this.prevButton.disabled = !this.count || this.cursor === 0;
+    this.nextButton.disabled = !this.count || this.cursor >= this.count - 1;
   }
 
   updateSummary() {
@@ -940,5 +1077,6 @@ const root = document.getElementById("runview");
 if (root) {
   const view = new RunView(root);
   document.addEventListener("rolle:open-run", (e) => view.open(e.detail.id));
+  document.addEventListener("rolle:models-changed", () => view.id && view.loadModels());
   window.rolleRunView = view; // for the tests and the bench, which read its state
 }
