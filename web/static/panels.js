@@ -230,15 +230,32 @@ export class RunsPanel {
   }
 }
 
+// A model's outputs as the car read them from its file: "steering [N,1]", one per output.
+function outputsText(outputs) {
+  if (!Array.isArray(outputs)) return "outputs unknown";
+  if (!outputs.length) return "no outputs";
+  const shape = (o) => (Array.isArray(o.shape) ? `[${o.shape.map((d) => d ?? "?").join(",")}]` : "");
+  return outputs.map((o) => `${o.name || "(unnamed)"} ${shape(o)}`.trim()).join(", ");
+}
+
+function validationText(v) {
+  if (!v) return "not validated since the car started (it is, before it drives)";
+  if (!v.ok) return "failed validation";
+  const parts = [typeof v.seconds === "number" ? `${v.seconds.toFixed(2)} s` : null, typeof v.model_mb === "number" ? `${v.model_mb} MB` : null].filter(Boolean);
+  return `validated${parts.length ? ` (${parts.join(", ")})` : ""}`;
+}
+
 export class ModelsPanel {
   constructor({ list, empty, file, msg, toast }) {
     Object.assign(this, { list, empty, file, msg, toast });
+    this.names = new Set();
     file.addEventListener("change", () => this.upload());
   }
 
   async load() {
     try {
       const models = await api("/api/models");
+      this.names = new Set(models.map((m) => m.name));
       this.list.replaceChildren(...models.map((m) => this.item(m)));
       this.empty.hidden = models.length > 0;
     } catch (err) {
@@ -248,16 +265,33 @@ export class ModelsPanel {
 
   item(m) {
     const name = el("span", { class: "model-name", text: m.name });
-    const meta = el("span", { class: "muted", text: `${fmtBytes(m.bytes)}${m.builtin ? " · shipped" : ""}` });
-    let action;
+    const date = m.created ? `trained ${when(m.created)}` : m.modified ? `file of ${when(m.modified)}` : null;
+    const meta = el("span", { class: "muted model-meta", text: [fmtBytes(m.bytes), m.builtin ? "shipped" : null, date].filter(Boolean).join(" · ") });
+    const outputs = el("span", { class: "muted model-outputs", text: `outputs: ${outputsText(m.outputs)}` });
+    const valid = el("span", { class: `muted model-valid${m.validation?.ok ? " ok" : ""}`, text: validationText(m.validation) });
+    const actions = el("div", { class: "model-actions" });
     if (m.active) {
-      action = el("span", { class: "badge badge-active", text: "active" });
+      actions.append(el("span", { class: "badge badge-active", text: "active" }));
     } else {
-      action = el("button", { type: "button", class: "small", text: "Activate" });
-      action.setAttribute("aria-label", `Activate ${m.name}`);
-      action.addEventListener("click", () => this.activate(m.name, action));
+      const activate = el("button", { type: "button", class: "small", text: "Activate" });
+      activate.setAttribute("aria-label", `Activate ${m.name}`);
+      activate.addEventListener("click", () => this.activate(m.name, activate));
+      actions.append(activate);
     }
-    return el("li", { class: `model${m.active ? " is-active" : ""}`, "data-model": m.name }, el("div", {}, name, meta), action);
+    if (!m.builtin) {
+      const del = el("button", { type: "button", class: "small danger-ghost", text: "Delete" });
+      del.setAttribute("aria-label", `Delete model ${m.name}`);
+      del.disabled = !!m.active;
+      del.title = m.active ? "The active model cannot be deleted: activate another one first" : `Delete ${m.name} from the car`;
+      del.addEventListener("click", () => this.remove(m));
+      actions.append(del);
+    }
+    return el(
+      "li",
+      { class: `model${m.active ? " is-active" : ""}`, "data-model": m.name },
+      el("div", { class: "model-info" }, name, meta, outputs, valid),
+      actions,
+    );
   }
 
   say(text, kind = "ok") {
@@ -278,15 +312,19 @@ export class ModelsPanel {
     this.say(`Checking ${f.name}…`, "wait");
     const form = new FormData();
     form.append("file", f, f.name);
+    const known = this.names;
     try {
       const res = await api("/api/models", { method: "POST", body: form });
-      this.say(`${res.name} is valid and kept. Activate it to drive with it.`, "ok");
+      if (res.active) this.say(`${res.name} is valid and replaced the active model: the car drives with the new version now.`, "ok");
+      else if (known.has(res.name)) this.say(`${res.name} is valid and replaced the earlier ${res.name}. Activate it to drive with it.`, "ok");
+      else this.say(`${res.name} is valid and kept. Activate it to drive with it.`, "ok");
     } catch (err) {
       this.say(`Refused: ${err.message}`, "error");
     } finally {
       this.file.value = "";
     }
     await this.load();
+    document.dispatchEvent(new CustomEvent("rolle:models-changed"));
   }
 
   async activate(name, button) {
@@ -299,5 +337,22 @@ export class ModelsPanel {
       this.say(`Could not activate ${name}: ${err.message}`, "error");
     }
     await this.load();
+  }
+
+  async remove(m) {
+    const ok = await confirmDialog(
+      "Delete this model?",
+      `${m.name} (${fmtBytes(m.bytes)}) will be deleted from the car. This cannot be undone: to use it again, upload it again.`,
+      "Delete model",
+    );
+    if (!ok) return;
+    try {
+      await api(`/api/models/${encodeURIComponent(m.name)}`, { method: "DELETE" });
+      this.say(`Deleted ${m.name}.`, "ok");
+    } catch (err) {
+      this.say(`Could not delete ${m.name}: ${err.message}`, "error");
+    }
+    await this.load();
+    document.dispatchEvent(new CustomEvent("rolle:models-changed"));
   }
 }
