@@ -600,8 +600,63 @@ function toast(text, kind = "info") {
   if (kind === "error" || kind === "warn") node.setAttribute("role", "alert");
   box.append(node);
   while (box.children.length > 4) box.firstElementChild.remove();
-  setTimeout(() => node.remove(), kind === "error" ? 8000 : 5000);
+  placeToasts();
+  setTimeout(() => {
+    node.remove();
+    placeToasts();
+  }, kind === "error" ? 8000 : 5000);
 }
+
+// Toasts never cover the joystick or Stop (a phone shows both with the view, and a thumb
+// needs to see them): they go to the bottom, or else the top, on the side that stays clear;
+// where nothing is clear they shrink to the newest message on one line. The view may be
+// covered for a moment; the controls never.
+const TOAST_SPOTS = ["bottom right", "bottom left", "top right", "top left"];
+
+function placeToasts() {
+  const box = $("toasts");
+  if (!box.children.length) return;
+  const keep = ["joystick", "stop"].map((id) => $(id).getBoundingClientRect()).filter((r) => r.width && r.height);
+  const bar = document.querySelector(".bar").getBoundingClientRect();
+  box.style.setProperty("--toast-top", `${Math.max(0, bar.bottom) + 8}px`);
+  const overlap = (a, b) => Math.max(0, Math.min(a.right, b.right) - Math.max(a.left, b.left)) * Math.max(0, Math.min(a.bottom, b.bottom) - Math.max(a.top, b.top));
+  const cost = () => {
+    const r = box.getBoundingClientRect();
+    return keep.reduce((sum, k) => sum + overlap(r, k), 0);
+  };
+  let best = null;
+  for (const compact of [false, true]) {
+    box.classList.toggle("compact", compact);
+    for (const spot of TOAST_SPOTS) {
+      box.dataset.spot = spot;
+      const c = cost();
+      if (c === 0) return;
+      if (!best || c < best.c) best = { c, spot, compact };
+    }
+  }
+  box.classList.toggle("compact", best.compact);
+  box.dataset.spot = best.spot;
+}
+
+let placing = false;
+const placeSoon = () => {
+  if (placing) return;
+  placing = true;
+  requestAnimationFrame(() => {
+    placing = false;
+    placeToasts();
+  });
+};
+addEventListener("scroll", placeSoon, { passive: true });
+addEventListener("resize", placeSoon);
+
+// A page that was touched is on a touch screen, whatever the browser reports: no keyboard help.
+addEventListener("pointerdown", (e) => {
+  if (e.pointerType === "touch" && !document.body.dataset.touch) {
+    document.body.dataset.touch = "1";
+    placeSoon();
+  }
+}, { passive: true });
 
 // -- the controls --
 

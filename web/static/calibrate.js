@@ -5,6 +5,21 @@
 
 import { api, confirmDialog } from "./panels.js";
 
+// A pulse width changes only when it is typed: a number field's own steps (↑/↓, Page Up and
+// Page Down, the mouse wheel over a focused field, the spin buttons, hidden in style.css)
+// would move the servo, or the motor, by a key pressed for something else, and Save
+// would write it. The keys do nothing here, as docs/page.md says.
+const STEP_KEYS = new Set(["ArrowUp", "ArrowDown", "PageUp", "PageDown"]);
+
+function typedOnly(input) {
+  input.addEventListener("keydown", (e) => {
+    if (STEP_KEYS.has(e.key)) e.preventDefault();
+  });
+  input.addEventListener("wheel", (e) => {
+    if (document.activeElement === input) e.preventDefault();
+  }, { passive: false });
+}
+
 export class CalibrationPanel {
   constructor({ send, claim, toast }) {
     Object.assign(this, { send, claim, toast });
@@ -31,6 +46,7 @@ export class CalibrationPanel {
       b.addEventListener("click", () => this.point(Number(b.dataset.preview)));
     }
     for (const input of this.inputs) {
+      if (input.type === "number") typedOnly(input);
       input.addEventListener("input", () => this.changed(input));
       input.addEventListener("change", () => this.changed(input));
       input.addEventListener("focus", () => {
