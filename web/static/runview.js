@@ -748,7 +748,7 @@ export class RunView {
   // -- selecting on the curves --
 
   press(e) {
-    if (!this.log || e.button !== 0) return;
+    if (!this.log || !this.count || e.button !== 0) return;
     this.curves.setPointerCapture(e.pointerId);
     this.pressed = { x: e.clientX, span: this.spanAt(e.clientX), dragging: false };
   }
