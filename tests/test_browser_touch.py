@@ -68,7 +68,16 @@ async def status_is(d, key: str, value) -> bool:
 
 @SIZES
 async def test_you_steer_the_autonomy_and_the_fps_tags_never_overlap(start_daemon, browser, device):
-    async with opened(start_daemon, browser, device=device, script=WIRE) as (d, _c, page, _l):
+    # Long watchdogs (command 5 s; frames: 4 / fps = 1 s): this is about the layout, and a
+    # busy machine may hold the page's ticks or the camera back long enough for the usual
+    # 0.5 s and 0.25 s to end the autonomous session before the tags are measured.
+    lenient = {"failsafe": {"command_timeout_s": 5.0}, "camera": {"source": "sim", "fps": 4}}
+    async with opened(start_daemon, browser, device=device, script=WIRE, **lenient) as (
+        d,
+        _c,
+        page,
+        _l,
+    ):
         await page.get_by_role("button", name="Autonomous").click()
         await eventually(lambda: status_is(d, "mode", "autonomous"), what="autonomous")
         await eventually(lambda: driving_forward(d), what="the model drives")
@@ -80,7 +89,7 @@ async def test_you_steer_the_autonomy_and_the_fps_tags_never_overlap(start_daemo
             for tag in ("#hud-mode", "#hud-takeover", "#hud-rec", "#hud-autonomy", "#hud-fps"):
                 await expect(page.locator(tag)).to_be_visible()
             await page.wait_for_timeout(600)  # the fps figure and the frame count are drawn
-            found = await page.evaluate(OVERLAPS, ".hud .tag, .hud .key")
+            found = await page.evaluate(OVERLAPS, "#view-wrap .tag, #view-wrap .legend .key")
             assert len(found["ids"]) >= 6, found["ids"]
             assert found["pairs"] == [], f"overlapping: {found['pairs']}"
             view = await rect(page, "#view-wrap")
@@ -88,7 +97,7 @@ async def test_you_steer_the_autonomy_and_the_fps_tags_never_overlap(start_daemo
                 assert view["left"] <= box["left"] and box["right"] <= view["right"] + 0.5
                 assert view["top"] <= box["top"] and box["bottom"] <= view["bottom"]
             clipped = await page.evaluate(
-                "[...document.querySelectorAll('.hud .tag')].filter((n) => n.getClientRects()"
+                "[...document.querySelectorAll('#view-wrap .tag')].filter((n) => n.getClientRects()"
                 ".length && n.scrollWidth > n.clientWidth + 1).map((n) => n.id)"
             )
             assert clipped == []
