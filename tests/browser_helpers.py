@@ -30,6 +30,15 @@ SCREENSHOTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "scree
 SIM = importlib.util.find_spec("rolle.sim.simulator") is not None
 CAMERA = {"source": "sim"} if SIM else {"source": "pattern"}
 DESKTOP = {"width": 1280, "height": 800}
+# The two screens layout tests are measured on: a phone (touch, portrait) and a laptop.
+PHONE = {
+    "viewport": {"width": 390, "height": 844},
+    "device_scale_factor": 2,
+    "is_mobile": True,
+    "has_touch": True,
+}
+WIDE = {"viewport": {"width": 1366, "height": 900}}
+SIZES = pytest.mark.parametrize("device", [PHONE, WIDE], ids=["390x844", "1366x900"])
 
 
 def chromium_available() -> str | None:

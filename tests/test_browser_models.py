@@ -5,18 +5,18 @@ uploading the active model again, which must not tell the user to activate it.""
 from __future__ import annotations
 
 import pytest
-from browser_helpers import BROWSER_TESTS, eventually, expect, opened, screenshot, tiny_model
+from browser_helpers import (
+    BROWSER_TESTS,
+    SIZES,
+    WIDE,
+    eventually,
+    expect,
+    opened,
+    screenshot,
+    tiny_model,
+)
 
 pytestmark = BROWSER_TESTS
-
-PHONE = {
-    "viewport": {"width": 390, "height": 844},
-    "device_scale_factor": 2,
-    "is_mobile": True,
-    "has_touch": True,
-}
-WIDE = {"viewport": {"width": 1366, "height": 900}}
-SIZES = pytest.mark.parametrize("device", [PHONE, WIDE], ids=["390x844", "1366x900"])
 
 
 @pytest.fixture(scope="module")

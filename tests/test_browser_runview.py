@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from browser_helpers import (
     BROWSER_TESTS,
+    SIZES,
     ConsoleLog,
     eventually,
     expect,
@@ -352,14 +353,6 @@ async def colour_pixels(page, rgb, tolerance: int = 40) -> int:
 # -- curation that is hard to get wrong --
 
 LONG = 2958  # the newcomer's run: 92 s at 32 fps
-PHONE = {
-    "viewport": {"width": 390, "height": 844},
-    "device_scale_factor": 2,
-    "is_mobile": True,
-    "has_touch": True,
-}
-WIDE = {"viewport": {"width": 1366, "height": 900}}
-SIZES = pytest.mark.parametrize("device", [PHONE, WIDE], ids=["390x844", "1366x900"])
 
 
 def long_run(root):

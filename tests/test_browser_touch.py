@@ -9,6 +9,9 @@ from __future__ import annotations
 import pytest
 from browser_helpers import (
     BROWSER_TESTS,
+    PHONE,
+    SIZES,
+    WIDE,
     WIRE,
     driving_forward,
     eventually,
@@ -19,15 +22,7 @@ from browser_helpers import (
 
 pytestmark = BROWSER_TESTS
 
-PHONE = {
-    "viewport": {"width": 390, "height": 844},
-    "device_scale_factor": 2,
-    "is_mobile": True,
-    "has_touch": True,
-}
 LANDSCAPE = {**PHONE, "viewport": {"width": 844, "height": 390}}
-WIDE = {"viewport": {"width": 1366, "height": 900}}
-SIZES = pytest.mark.parametrize("device", [PHONE, WIDE], ids=["390x844", "1366x900"])
 
 # Every visible element of `selector` with its box, and the pairs whose boxes overlap.
 OVERLAPS = """(selector) => {
