@@ -6,7 +6,8 @@
    thread of this process so both ends share one clock; the viewers run in a
    subprocess so their decoding does not compete for this process's GIL.
 2. CPU: `rolle serve` in a subprocess at 32 fps with one viewer; CPU time over a
-   window divided by wall time, as a share of one core.
+   window divided by wall time, as a share of one core: the daemon's and its model
+   process's (the model runs in a sandbox process of its own, on every frame).
 
     python bench/control_latency.py [--messages 2000] [--camera sim|pattern] [--cpu-seconds 10] [--takeover]
 """
@@ -87,9 +88,12 @@ async def viewers(url: str, n: int, seconds: float) -> None:
     print(json.dumps({"viewer_fps": fps}), flush=True)
 
 
-async def measure_latency(daemon: Daemon, messages: int, takeover: bool = False) -> list[float]:
+async def measure_latency(
+    daemon: Daemon, messages: int, takeover: bool = False, inference: list | None = None
+) -> list[float]:
     """Manual drives; or, with `takeover`, takeover drives in autonomous mode (the model
-    running on every frame and its prediction recorded, the pilot's drive steering)."""
+    running on every frame and its prediction recorded, the pilot's drive steering).
+    `inference` gets the telemetry's `inference_ms` of every frame meanwhile."""
     bus = daemon.hw.bus
     reg = channel_register(daemon.cfg.steering.channel)
     loop = asyncio.get_running_loop()
@@ -111,8 +115,11 @@ async def measure_latency(daemon: Daemon, messages: int, takeover: bool = False)
         )
 
         async def drain():
-            async for _ in ws:
-                pass
+            async for msg in ws:
+                if inference is not None and msg.type == aiohttp.WSMsgType.TEXT:
+                    t = json.loads(msg.data)
+                    if t.get("type") == "telemetry" and t.get("inference_ms") is not None:
+                        inference.append(t["inference_ms"])
 
         reader = asyncio.create_task(drain())
         if takeover:
@@ -138,10 +145,24 @@ async def measure_latency(daemon: Daemon, messages: int, takeover: bool = False)
     return lat
 
 
-def proc_cpu_seconds(pid: int) -> float:
+def proc_cpu_seconds(pid: int, children: bool = True) -> float:
+    """The CPU time of a process and, with `children`, of its live child processes (the
+    daemon's model runs in one: its inference is the daemon's work)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     ticks = os.sysconf("SC_CLK_TCK")
-    return (int(fields[11]) + int(fields[12])) / ticks
+    total = (int(fields[11]) + int(fields[12])) / ticks
+    if children:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            try:
+                kids = Path(f"/proc/{pid}/task/{tid}/children").read_text().split()
+            except OSError:
+                continue
+            for kid in kids:
+                try:
+                    total += proc_cpu_seconds(int(kid), children=False)
+                except OSError:
+                    pass
+    return total
 
 
 async def measure_cpu(camera: str, seconds: float) -> dict:
@@ -207,8 +228,9 @@ def main() -> None:
         )  # fmt: skip
         time.sleep(2.0)
         lat = asyncio.run(measure_latency(daemon, args.messages))
+        inference: list[float] = []
         lat_takeover = (
-            asyncio.run(measure_latency(daemon, args.messages, takeover=True))
+            asyncio.run(measure_latency(daemon, args.messages, takeover=True, inference=inference))
             if args.takeover
             else None
         )
@@ -228,6 +250,11 @@ def main() -> None:
             f"  takeover drives in autonomous mode: p50 {statistics.median(lat_takeover):.3f} ms"
             f"   p99 {percentile(lat_takeover, 99):.3f} ms   max {max(lat_takeover):.3f} ms"
         )
+        if inference:
+            print(
+                f"  autonomous inference (telemetry inference_ms, {len(inference)} frames):"
+                f" p50 {statistics.median(inference):.3f} ms   p99 {percentile(inference, 99):.3f} ms"
+            )
     print(f"  viewers received {statistics.median(viewer_fps):.1f} fps each (median)")
     cpu = asyncio.run(measure_cpu(args.camera, args.cpu_seconds))
     print(
