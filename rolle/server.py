@@ -86,6 +86,8 @@ def _refused(exc: Refused) -> web.Response:
     status = {
         codes.NOT_FOUND: 404,
         codes.MODEL_NOT_FOUND: 404,
+        codes.MODEL_SHIPPED: 403,
+        codes.MODEL_ACTIVE: 409,
         codes.BUSY: 409,
         codes.STORAGE: 507,
     }.get(exc.code, 400)
@@ -329,21 +331,38 @@ async def run_frame(request: web.Request) -> web.StreamResponse:
     return web.Response(body=jpeg, content_type="image/jpeg", headers=headers)
 
 
+def _idle_run(request: web.Request) -> str:
+    """The run named in the path, which must not be recording (its run.json is rewritten then)."""
+    run_id = _review_run(request)
+    if _car(request).runs.busy(run_id):
+        raise _Refusal(409, "busy", "that run is being recorded; stop recording first")
+    return run_id
+
+
 @_refusals
 async def run_set_excluded(request: web.Request) -> web.Response:
-    car = _car(request)
-    run_id = _review_run(request)
-    if car.runs.busy(run_id):
-        return _fail(409, "busy", "that run is being recorded; stop recording first")
+    run_id = _idle_run(request)
     body = await _json_object(request)
     if "ranges" not in body:
         return _fail(400, "bad_message", "the body needs 'ranges': [[first, last], ...]")
+    data_dir = _car(request).runs.data_dir
+    return await _change_excluded(review.set_excluded, data_dir, run_id, body["ranges"])
+
+
+@_refusals
+async def run_undo_excluded(request: web.Request) -> web.Response:
+    run_id = _idle_run(request)
+    return await _change_excluded(review.undo_excluded, _car(request).runs.data_dir, run_id)
+
+
+async def _change_excluded(change, *args) -> web.Response:
+    """A change of a run's exclusions (set or undo) in a thread, its refusals answered."""
     try:
-        result = await asyncio.to_thread(
-            review.set_excluded, car.runs.data_dir, run_id, body["ranges"]
-        )
+        result = await asyncio.to_thread(change, *args)
     except review.BadRanges as exc:
         return _fail(400, "bad_message", str(exc))
+    except review.NothingToUndo as exc:
+        return _fail(409, codes.NOTHING_TO_UNDO, str(exc))
     except UserError as exc:  # run.json unreadable: nothing written
         return _fail(507, "storage", str(exc))
     except OSError as exc:  # a full disk, a read-only data dir: run.json is as it was
@@ -402,8 +421,13 @@ async def job_status(request: web.Request) -> web.Response:
 # -- models --
 
 
+async def _models(car: Car) -> list[dict]:
+    """The listing reads each model file's header once per version: in a thread."""
+    return await asyncio.to_thread(car.models.list)
+
+
 async def models_list(request: web.Request) -> web.Response:
-    return web.json_response(_car(request).models.list())
+    return web.json_response(await _models(_car(request)))
 
 
 async def models_upload(request: web.Request) -> web.Response:
@@ -447,17 +471,29 @@ async def models_upload(request: web.Request) -> web.Response:
     finally:
         if staged is not None:
             car.models.discard(staged)
-    return web.json_response({"name": name, "models": car.models.list()}, status=201)
+    active = name == car.models.active  # a new version of the active model is loaded at once
+    return web.json_response(
+        {"name": name, "active": active, "models": await _models(car)}, status=201
+    )
 
 
 async def models_activate(request: web.Request) -> web.Response:
+    return await _model_change(request, Car.activate_model, "active")
+
+
+async def models_delete(request: web.Request) -> web.Response:
+    return await _model_change(request, Car.delete_model, "deleted")
+
+
+async def _model_change(request: web.Request, change, key: str) -> web.Response:
+    """Activate or delete the named model; answers `{key: name, "models": [...]}`."""
     car = _car(request)
     name = request.match_info["name"]
     try:
-        await car.activate_model(name)
+        await change(car, name)
     except Refused as exc:
         return _refused(exc)
-    return web.json_response({"active": name, "models": car.models.list()})
+    return web.json_response({key: name, "models": await _models(car)})
 
 
 async def calibration(request: web.Request) -> web.Response:
@@ -715,11 +751,13 @@ def make_app(car: Car, token: str) -> web.Application:
     app.router.add_get("/api/runs/{id}/log", run_log)
     app.router.add_get("/api/runs/{id}/frames/{n}", run_frame)
     app.router.add_put("/api/runs/{id}/excluded", run_set_excluded)
+    app.router.add_post("/api/runs/{id}/excluded/undo", run_undo_excluded)
     app.router.add_post("/api/runs/{id}/score", run_score)
     app.router.add_get("/api/jobs/{job}", job_status)
     app.router.add_get("/api/models", models_list)
     app.router.add_post("/api/models", models_upload)
     app.router.add_post("/api/models/{name}/activate", models_activate)
+    app.router.add_delete("/api/models/{name}", models_delete)
     app.router.add_get("/api/calibration", calibration)
     app.router.add_get("/api/sim", sim_state)
     app.router.add_get("/api/sim/map.png", sim_map)

@@ -18,6 +18,8 @@ ANOTHER_PILOT = "another_pilot"  # another connection holds control
 NO_MODEL = "no_model"  # autonomous mode needs an active model
 MODEL_NOT_FOUND = "model_not_found"
 BAD_MODEL = "bad_model"  # an upload or activation that fails validation
+MODEL_ACTIVE = "model_active"  # the active model cannot be deleted
+MODEL_SHIPPED = "model_shipped"  # a model shipped with RollE cannot be deleted
 CALIBRATING = "calibrating"  # a calibration request refused; the text says why
 STOP_LATCHED = "stop_latched"  # after a stop the throttle stays neutral until it is centred
 NOT_SIM = "not_sim"  # a simulator-only request on a real car
@@ -25,6 +27,7 @@ RECORDING_FAILED = "recording_failed"
 STORAGE = "storage"  # disk full, no file handles, a read-only data directory
 BUSY = "busy"  # would slow a car that drives, or touches a run being recorded
 NOT_FOUND = "not_found"
+NOTHING_TO_UNDO = "nothing_to_undo"  # a run's exclusions have no earlier state to go back to
 
 # -- failsafe notices: the car was stopped --
 STOP_PRESSED = "stop_pressed"
@@ -45,6 +48,8 @@ REFUSALS = (
     NO_MODEL,
     MODEL_NOT_FOUND,
     BAD_MODEL,
+    MODEL_ACTIVE,
+    MODEL_SHIPPED,
     CALIBRATING,
     STOP_LATCHED,
     NOT_SIM,
@@ -52,6 +57,7 @@ REFUSALS = (
     STORAGE,
     BUSY,
     NOT_FOUND,
+    NOTHING_TO_UNDO,
 )
 FAILSAFES = (
     STOP_PRESSED,
