@@ -12,6 +12,15 @@ MQTT is one more pilot: the car's lease, watchdog and latched stop apply as they
 to the page. The broker going away never stops the daemon: the session is released
 at once (neutral if MQTT was driving), the link state says "down", and the bridge
 reconnects with a capped backoff.
+
+Stop jumps every queue. The bridge keeps two connections to the broker: the main one
+for everything else, and one that carries only `<prefix>stop`, so a stop never waits
+behind a flood of drives in the main connection's TCP stream. A stop is acted on as it
+arrives; the drives (and mode changes) that were already waiting then, in the main
+connection's queue or in this machine's socket buffer, are dropped. Each connection's
+socket is read through a `PacketGuard` (rolle/mqttguard.py): packets over the size cap
+are skipped unread, and drives over the rate limit are dropped before the MQTT client
+decodes them. What was dropped, and why, is counted in the link state.
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
 import ipaddress
 import json
 import logging
@@ -29,9 +39,19 @@ import ssl
 import time
 
 import aiomqtt
+from paho.mqtt.client import MQTT_CLEAN_START_FIRST_ONLY
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
 
 from rolle.car import Car, Refused, codes, command_value
 from rolle.config import ConfigError, MqttConfig
+from rolle.mqttguard import (
+    Bucket,
+    CommandQueue,
+    PacketGuard,
+    listening_beyond_loopback,
+    publish_topic,
+)
 
 log = logging.getLogger("rolle.mqtt")
 
@@ -43,7 +63,18 @@ SHUTDOWN_TIMEOUT_S = 1.0  # the offline status and the goodbye, each, when the d
 KEEPALIVE_S = 5  # a link that went silent (no FIN) is found within 1.5 times this
 STATUS_EVERY_S = 5.0  # the retained status is refreshed this often, and after every notice
 MAX_PAYLOAD_BYTES = 64  # a command is a short text; anything longer is refused unread
+# A packet from the broker longer than this plus the prefix is skipped unread: a command
+# with its topic fits many times over. MQTT 5 brokers are told so at CONNECT and drop it.
+MAX_PACKET_BYTES = 1024
 OUTBOX = 256  # errors and notices waiting for the broker; the oldest go first
+QUEUE = 64  # decoded messages waiting for the car; when full, the oldest drive goes
+# Rate limits, as token buckets (a second's worth may come at once): the drive stream
+# (a servo takes ~50 pulses a second; the page sends 20), the other commands, and stops
+# (every stop that passes stops the car, so one dropped in a flood of stops loses nothing).
+DRIVE_RATE_HZ, DRIVE_BURST = 500.0, 100.0
+COMMAND_RATE_HZ, COMMAND_BURST = 20.0, 20.0
+STOP_RATE_HZ, STOP_BURST = 50.0, 20.0
+DROPS_LOG_S = 10.0  # drops are logged as counts, at most this often
 
 # Commands and the QoS we accept them with: the drive stream at most once (a stale
 # repeat is worse than a lost one), the rest at least once.
@@ -57,10 +88,30 @@ IN_TOPICS = {
     "stop": 1,
     "lap": 1,
 }
-NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+# What each topic is to the guards: drives are rate-limited together and dropped when a
+# stop overtakes them, as are mode changes (a stop means manual); the rest is only limited.
+KINDS = {
+    "steering": "drive",
+    "throttle": "drive",
+    "heartbeat": "drive",
+    "takeover": "takeover",
+    "mode": "mode",
+    "record": "command",
+    "lap": "command",
+    "stop": "stop",
+}
+STOP_DROPS = {"drive", "mode"}
+# ASCII digits only: Python's float() and \d also take "٩" (Arabic-Indic nine) and the like.
+NUMBER = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")
 SWITCH = {"on": True, "true": True, "1": True, "off": False, "false": False, "0": False}
 OFFLINE_LOST = json.dumps({"online": False, "reason": "connection lost"})
 OFFLINE_SHUTDOWN = json.dumps({"online": False, "reason": "shutdown"})
+DROP_WORDS = {
+    "rate": "over the rate limit",
+    "full": "from a full queue",
+    "stopped": "overtaken by a stop",
+    "oversize": "oversize packets, unread",
+}
 
 
 def _text(name: str, payload: bytes) -> str:
@@ -110,6 +161,33 @@ def _loopback(host: str) -> bool:
         return False
 
 
+class ListenerRefused(Exception):
+    """The broker takes connections from other machines and the bridge has no login."""
+
+
+def _unsupported_protocol(exc: aiomqtt.MqttError) -> bool:
+    """A CONNACK that says "not MQTT 5" (a 3.1.1 broker answers 1; paho calls it 132)."""
+    rc = getattr(exc, "rc", None)
+    return isinstance(exc, aiomqtt.MqttCodeError) and getattr(rc, "value", rc) in (1, 132)
+
+
+def _guard_socket(client: aiomqtt.Client, guard: functools.partial) -> None:
+    """Reads `client`'s socket through `guard(sock)` on every connection it makes.
+
+    aiomqtt has no hook of its own for this. Its paho client calls socket_open once the
+    socket exists and before a byte is read (CONNECT is sent after it): there the guard
+    takes the socket's place, and paho and aiomqtt both read through it."""
+    paho = client._client
+    opened = paho.on_socket_open
+
+    def on_open(mqttc, userdata, sock) -> None:
+        wrapped = guard(sock)
+        mqttc._sock = wrapped
+        opened(mqttc, userdata, wrapped)
+
+    paho.on_socket_open = on_open
+
+
 class Bridge:
     """One car's topics on one broker, for the life of the daemon."""
 
@@ -137,6 +215,28 @@ class Bridge:
         self.wake = asyncio.Event()
         self.status_due = True
         self._last_failure = ""
+        # -- the guards --
+        self.kinds = {self.topic(name): kind for name, kind in KINDS.items()}
+        self._raw_kinds = {t.encode(): k for t, k in self.kinds.items()}
+        self.max_packet = MAX_PACKET_BYTES + len(self.prefix.encode())
+        self.protocol = aiomqtt.ProtocolVersion.V5  # 3.1.1 if the broker knows no better
+        # Messages dropped, by reason: over the rate limit, the queue full, overtaken by a
+        # stop, and packets over the size cap (skipped unread). Shown in the link state.
+        self.dropped = {"rate": 0, "full": 0, "stopped": 0, "oversize": 0}
+        self._logged_drops = dict(self.dropped)
+        self.queue: CommandQueue | None = None  # the main connection's, while it is up
+        self.guard: PacketGuard | None = None  # the main connection's socket, likewise
+        self._fence = 0  # main-stream bytes received before the latest stop
+        self._buckets = {
+            "drive": Bucket(DRIVE_RATE_HZ, DRIVE_BURST),
+            "takeover": Bucket(DRIVE_RATE_HZ, DRIVE_BURST),
+            "mode": Bucket(COMMAND_RATE_HZ, COMMAND_BURST),
+            "command": Bucket(COMMAND_RATE_HZ, COMMAND_BURST),
+            "stop": Bucket(STOP_RATE_HZ, STOP_BURST),
+        }
+        self._buckets["takeover"] = self._buckets["drive"]  # one drive stream
+        self._buckets["mode"] = self._buckets["command"]
+        self._link_state: dict = {}
 
     def topic(self, name: str) -> str:
         return self.prefix + name
@@ -175,11 +275,39 @@ class Bridge:
         elif name == "record":
             s.record(switch(name, payload))
         elif name == "stop":
-            s.stop("stop from MQTT")
+            self._stop()
         elif name == "lap":
             s.mark_lap()
         else:
             raise Refused(codes.UNKNOWN_TYPE, f"unknown topic {self.topic(name)!r}")
+
+    def _stop(self) -> None:
+        """Neutral now; then the drives and mode changes that were already waiting are void:
+        those the MQTT client decoded, and the main stream's bytes this machine holds."""
+        self.session.stop("stop from MQTT")
+        if self.queue is not None:
+            self.dropped["stopped"] += self.queue.purge(STOP_DROPS)
+        if self.guard is not None:
+            self._fence = self.guard.horizon()
+
+    def _kind(self, message: aiomqtt.Message) -> str | None:
+        return self.kinds.get(message.topic.value)
+
+    def _admit(self, link: str, packet: bytes, start: int) -> bool:
+        """The guard's question for each whole packet from the broker: pass it on?"""
+        topic = publish_topic(packet)
+        if topic is None:
+            return True  # the protocol's own packets (acks, pings) always pass
+        kind = self._raw_kinds.get(topic)
+        if kind is None:
+            return True  # not ours to limit: answered as an unknown topic, once decoded
+        if link == "main" and kind in STOP_DROPS and start < self._fence:
+            self.dropped["stopped"] += 1  # it was on its way before the latest stop
+            return False
+        if not self._buckets[kind].take():
+            self.dropped["rate"] += 1
+            return False
+        return True
 
     # -- out --
 
@@ -197,8 +325,21 @@ class Bridge:
     def _status(self) -> str:
         return json.dumps({**self.car.snapshot(), "online": True, "t": round(time.time(), 3)})
 
-    def _link(self, state: str) -> None:
-        self.car.set_link("mqtt", {"state": state, "broker": self.url})
+    def _link(self, state: str, reason: str = "") -> None:
+        # One dict, kept: the drop counts in it stay current without another call.
+        self._link_state = {"state": state, "broker": self.url, "dropped": self.dropped}
+        if reason:
+            self._link_state["reason"] = reason
+        self.car.set_link("mqtt", self._link_state)
+
+    def _log_drops(self) -> None:
+        new = {k: n - self._logged_drops[k] for k, n in self.dropped.items()}
+        if any(new.values()):
+            self._logged_drops = dict(self.dropped)
+            log.warning(
+                "MQTT: dropped %s",
+                ", ".join(f"{n} {DROP_WORDS[k]}" for k, n in new.items() if n),
+            )
 
     # -- the connection --
 
@@ -207,20 +348,34 @@ class Bridge:
         loop = asyncio.get_running_loop()
         unsubscribe = self.car.subscribe(self._notice)
         delay = BACKOFF_FIRST_S
+        attempt = 0
         try:
             while True:
                 _check_cancel()
+                attempt += 1
                 self._link("connecting")
                 connected_at = None
                 try:
-                    async with self._client() as client:
+                    async with self._client("main") as client, self._client("stop") as stops:
+                        await self._check_listener(first=attempt == 1)
+                        await stops.subscribe(self.topic("stop"), qos=IN_TOPICS["stop"])
                         await client.subscribe(
-                            [(self.topic(name), qos) for name, qos in IN_TOPICS.items()]
+                            [(self.topic(n), q) for n, q in IN_TOPICS.items() if n != "stop"]
                         )
                         connected_at = loop.time()
-                        await self._serve(client)  # releases the session the moment it drops
+                        await self._serve(client, stops)  # releases the session as it drops
+                except ListenerRefused as exc:
+                    self._link("refused", str(exc))
+                    self._failed(exc, BACKOFF_MAX_S)
+                    delay = BACKOFF_MAX_S
                 except aiomqtt.MqttError as exc:
                     self._link("down")
+                    v5 = self.protocol is aiomqtt.ProtocolVersion.V5
+                    if connected_at is None and v5 and _unsupported_protocol(exc):
+                        log.info("MQTT broker %s speaks MQTT 3.1.1 only", self.url)
+                        self.protocol = aiomqtt.ProtocolVersion.V311
+                        attempt -= 1
+                        continue  # at once, in the broker's own version
                     if connected_at is None:
                         self._failed(exc, delay)
                     else:
@@ -229,6 +384,8 @@ class Bridge:
                         # once (another client with our client_id) keeps backing off.
                         if loop.time() - connected_at >= STEADY_S:
                             delay = BACKOFF_FIRST_S
+                finally:
+                    self.queue = self.guard = None
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, BACKOFF_MAX_S)
         finally:
@@ -236,22 +393,84 @@ class Bridge:
             self.session.close(codes.SHUTDOWN, "the daemon stops")
             self._link("down")
 
-    def _client(self) -> aiomqtt.Client:
-        return aiomqtt.Client(
+    def _client(self, link: str) -> aiomqtt.Client:
+        """The main connection ("main": every topic but stop, the will, everything out) or
+        the stop connection ("stop": <prefix>stop only)."""
+        v5 = self.protocol is aiomqtt.ProtocolVersion.V5
+        properties = None
+        if v5:
+            properties = Properties(PacketTypes.CONNECT)
+            properties.MaximumPacketSize = self.max_packet  # the broker drops longer ones
+        identifier = self.cfg.client_id or None
+        if identifier and link == "stop":
+            identifier = f"{identifier[:124]}/stop"  # a broker drops the older of two equal ids
+
+        def queue(maxsize: int = 0) -> CommandQueue:  # aiomqtt's queue_type: called once, here
+            made = CommandQueue(limit=QUEUE, kind=self._kind, counts=self.dropped)
+            if link == "main":
+                self.queue = made
+            return made
+
+        client = aiomqtt.Client(
             self.host,
             self.port,
             username=self.username,
             password=self.password,
-            identifier=self.cfg.client_id or None,
-            will=aiomqtt.Will(self.topic("status"), OFFLINE_LOST, qos=1, retain=True),
-            clean_session=True,  # nothing queued for us while we are away: no stale commands
+            identifier=identifier,
+            protocol=self.protocol,
+            properties=properties,
+            will=(
+                aiomqtt.Will(self.topic("status"), OFFLINE_LOST, qos=1, retain=True)
+                if link == "main"
+                else None
+            ),
+            # Nothing queued for us while we are away: no stale commands.
+            clean_session=None if v5 else True,
+            clean_start=True if v5 else MQTT_CLEAN_START_FIRST_ONLY,  # paho: 3.1.1 takes no other
             timeout=TIMEOUT_S,
             keepalive=KEEPALIVE_S,
             tls_context=self.tls,
             logger=logging.getLogger("rolle.mqtt.client"),
             # Errors and notices leave at once, not after the broker's delayed ACK (Nagle).
             socket_options=((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),),
+            queue_type=queue,
         )
+        _guard_socket(client, functools.partial(self._guarded, link))
+        return client
+
+    def _guarded(self, link: str, sock) -> PacketGuard:
+        guard = PacketGuard(
+            sock, self.max_packet, functools.partial(self._admit, link), self.dropped
+        )
+        if link == "main":
+            self.guard = guard
+            self._fence = 0  # a new stream: nothing in it came before a stop
+        return guard
+
+    async def _check_listener(self, first: bool) -> None:
+        """Without a login, only a broker that no other machine can reach may drive the car.
+
+        Checked on every connection, as the broker may have changed: the address the
+        connection reached, and the broker's port on this machine's own addresses. At
+        start-up (the first attempt) a refusal is the daemon's one-line config error."""
+        if self.username is not None or self.cfg.anonymous:
+            return
+        if self.guard is None:  # paho calls socket_open on every connection
+            raise RuntimeError("the MQTT connection's socket guard is missing")
+        peer = self.guard.getpeername()[0]
+        beyond = await listening_beyond_loopback(peer, self.port)
+        if beyond is None:
+            return
+        text = (
+            f"mqtt.broker {self.url} takes connections from other machines "
+            f"(at {_netloc(beyond, self.port)}) and the bridge has no login: anyone who can "
+            "reach it could drive the car; set mqtt.username and mqtt.password (with an ACL "
+            "on the broker), make the broker listen on 127.0.0.1 only, "
+            "or set mqtt.anonymous = true to accept that"
+        )
+        if first:
+            raise ConfigError(text)
+        raise ListenerRefused(text)
 
     def _failed(self, exc: Exception, delay: float) -> None:
         text = str(exc)
@@ -260,7 +479,7 @@ class Bridge:
         self._last_failure = text
         log.log(level, "cannot reach MQTT broker %s (%s); retrying in %g s", self.url, text, delay)
 
-    async def _serve(self, client: aiomqtt.Client) -> None:
+    async def _serve(self, client: aiomqtt.Client, stops: aiomqtt.Client) -> None:
         """The connected link: returns never; raises MqttError when the link drops."""
         _check_cancel()
         self._last_failure = ""
@@ -268,7 +487,7 @@ class Bridge:
         self.status_due = True
         self._link("connected")
         log.info("MQTT connected to %s, topics %s*", self.url, self.prefix)
-        jobs = [self._read(client), self._write(client)]
+        jobs = [self._read(client), self._read(stops), self._write(client)]
         if self.cfg.telemetry_hz > 0:
             jobs.append(self._telemetry(client))
         if self.cfg.camera_hz > 0:
@@ -281,7 +500,7 @@ class Bridge:
             # a clean goodbye, each bounded so a broker that hangs cannot hold the shutdown.
             self.session.release(codes.SHUTDOWN, "the daemon stops")
             await _cancel(tasks)
-            client.timeout = SHUTDOWN_TIMEOUT_S
+            client.timeout = stops.timeout = SHUTDOWN_TIMEOUT_S
             with contextlib.suppress(aiomqtt.MqttError, OSError, TimeoutError):
                 await client.publish(self.topic("status"), OFFLINE_SHUTDOWN, qos=1, retain=True)
             raise
@@ -304,6 +523,7 @@ class Bridge:
         """Errors and notices as they come, and the retained status when it changes."""
         loop = asyncio.get_running_loop()
         status_at = 0.0
+        drops_at = loop.time()
         while True:
             _check_cancel()
             self.wake.clear()
@@ -313,6 +533,9 @@ class Bridge:
                 self.status_due = False
                 status_at = loop.time()
                 await client.publish(self.topic("status"), self._status(), qos=1, retain=True)
+            if loop.time() >= drops_at + DROPS_LOG_S:
+                drops_at = loop.time()
+                self._log_drops()
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(max(0.0, status_at + STATUS_EVERY_S - loop.time())):
                     await self.wake.wait()

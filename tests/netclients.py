@@ -3,7 +3,9 @@
 - `Slowloris`: many connections that trickle a request head and never finish it,
   reconnecting when the server closes them, as the attack tools do;
 - `RawWebSocket`: a websocket client that writes frames by hand, so it can send what
-  no library would (permessage-deflate frames the server never agreed to).
+  no library would (permessage-deflate frames the server never agreed to);
+- `RawMqtt`: a blocking MQTT 3.1.1 publisher that writes packets by hand, as fast as
+  the socket takes them (a flood), or of any size.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import asyncio
 import base64
 import contextlib
 import os
+import socket
 import struct
 import zlib
 
@@ -188,6 +191,47 @@ async def _attack_main(kind: str, host: str, port: int, n: int, source: str) -> 
     await attack.stop()
     print(json.dumps({"connects": attack.connects, "closed_by_server": attack.closed_by_server,
                       "connect_timeouts": attack.connect_timeouts}), flush=True)  # fmt: skip
+
+
+def mqtt_packet(kind: int, body: bytes) -> bytes:
+    """A whole MQTT packet: the first byte, the remaining length (7 bits a byte), the body."""
+    head, n = bytearray([kind]), len(body)
+    while True:
+        n, byte = divmod(n, 128)
+        head.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(head) + body
+
+
+def mqtt_string(text: str) -> bytes:
+    raw = text.encode()
+    return struct.pack("!H", len(raw)) + raw
+
+
+def mqtt_publish(topic: str, payload: bytes, qos: int = 0, packet_id: int = 1) -> bytes:
+    ident = struct.pack("!H", packet_id) if qos else b""
+    return mqtt_packet(0x30 | qos << 1, mqtt_string(topic) + ident + payload)
+
+
+class RawMqtt:
+    """A blocking MQTT 3.1.1 client that connects, then writes whatever bytes it is given."""
+
+    def __init__(self, host: str, port: int, client_id: str = "raw", source: str = "") -> None:
+        self.sock = socket.create_connection((host, port), 5, (source, 0) if source else None)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        connect = mqtt_string("MQTT") + bytes([4, 0x02]) + struct.pack("!H", 60)
+        self.sock.sendall(mqtt_packet(0x10, connect + mqtt_string(client_id)))
+        ack = self.sock.recv(4)
+        if len(ack) < 4 or ack[0] != 0x20 or ack[3] != 0:
+            raise ConnectionError(f"the broker refused the connection: {ack!r}")
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendall(data)
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.sendall(b"\xe0\x00")  # DISCONNECT
+        self.sock.close()
 
 
 class AttackProcess:

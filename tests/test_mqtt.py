@@ -46,10 +46,11 @@ def free_port() -> int:
 class Mosquitto:
     """A broker of our own on loopback: started, killed (no goodbye) and restarted on one port."""
 
-    def __init__(self, folder: Path, extra: str = "") -> None:
+    def __init__(self, folder: Path, extra: str = "", bind: str = "127.0.0.1") -> None:
         self.folder = folder
         self.port = free_port()
         self.extra = extra
+        self.bind = bind  # "": every address of this machine, as a broker on a network listens
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -58,8 +59,9 @@ class Mosquitto:
 
     def start(self, timeout: float = 10.0) -> None:
         conf = self.folder / "mosquitto.conf"
+        listener = f"listener {self.port} {self.bind}".rstrip()
         conf.write_text(
-            f"listener {self.port} 127.0.0.1\n"
+            f"{listener}\n"
             # Started as root, mosquitto would drop to its own user and lose our files.
             f"user {getpass.getuser()}\n"
             "persistence false\n"
@@ -382,7 +384,11 @@ async def test_telemetry_at_its_rate_and_a_retained_status(start_daemon, broker)
             msg = driving.json()
             assert msg["type"] == "telemetry" and msg["frame"] is not None
             assert msg["control"] == "you"  # the MQTT session holds control
-            assert msg["mqtt"] == {"state": "connected", "broker": broker.url}
+            assert msg["mqtt"] == {
+                "state": "connected",
+                "broker": broker.url,
+                "dropped": {"rate": 0, "full": 0, "stopped": 0, "oversize": 0},
+            }
             t0 = me.mark()
             await asyncio.sleep(2.0)
             got = me.on("RollE_MKII/telemetry", since=t0)

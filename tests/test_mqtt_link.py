@@ -98,7 +98,8 @@ async def test_a_tls_broker_with_its_own_ca(start_daemon, tmp_path):
             async with tls.client(tls_context=context) as me:
                 await me.publish("RollE_MKII/throttle", "0.3")
                 await wait_until(lambda: throttle_us(d) > NEUTRAL + 50)
-            assert (await d.status())["mqtt"] == {"state": "connected", "broker": url}
+            link = (await d.status())["mqtt"]
+            assert (link["state"], link["broker"]) == ("connected", url)
     finally:
         tls.kill()
 

@@ -1,0 +1,292 @@
+"""What a broker client cannot do to the MQTT bridge: the guards between the socket and the car.
+
+Anyone who can publish to the car's topics can send it anything, as fast as the broker
+forwards it. The bridge (rolle/mqtt.py) puts these between the broker and the car:
+
+- `PacketGuard` wraps the broker connection's socket. It reads the MQTT framing itself,
+  in blocks, before the MQTT client sees a byte: a packet longer than `max_bytes` is
+  skipped as it arrives, never held whole (a 200 MB publish costs a 64 KB buffer), and
+  a packet `admit` refuses (a drive over the rate, a drive from before a stop) is
+  dropped at the cost of its header. Only whole packets that pass reach the client.
+- `Bucket`: the rate limit, a token bucket on an injected clock.
+- `CommandQueue` holds what the client has decoded for the bridge: a bounded queue where
+  the oldest drive goes first when it is full, and a stop can purge the drives that
+  were waiting when it came.
+- `listening_beyond_loopback` and `is_loopback`: does the broker take connections from
+  other machines (the address the connection reached; the broker's port on this
+  machine's own network addresses)? If so, a bridge without a login refuses to drive.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import fcntl
+import ipaddress
+import socket
+import struct
+import termios
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+READ_BYTES = 4096  # one read from the socket: at most about 130 small packets at once
+SKIP_BYTES = 65536  # reads while skipping an oversize packet: discarded as they come
+PUBLISH = 3  # the packet type in a fixed header's high nibble
+PROBE_TIMEOUT_S = 0.5
+
+
+class Bucket:
+    """A token bucket: `rate` a second on average, bursts of up to `burst`."""
+
+    def __init__(self, rate: float, burst: float, clock: Callable[[], float] = time.monotonic):
+        self.rate = rate
+        self.burst = burst
+        self.clock = clock
+        self._tokens = burst
+        self._at = clock()
+
+    def take(self) -> bool:
+        now = self.clock()
+        self._tokens = min(self.burst, self._tokens + (now - self._at) * self.rate)
+        self._at = now
+        if self._tokens < 1.0:
+            return False
+        self._tokens -= 1.0
+        return True
+
+
+def publish_topic(packet: bytes) -> bytes | None:
+    """The topic of a whole PUBLISH packet (fixed header included), else None."""
+    if packet[0] >> 4 != PUBLISH:
+        return None
+    i = 1
+    while packet[i] & 0x80:  # the remaining length's bytes; PacketGuard checked there are <= 4
+        i += 1
+    start = i + 3
+    if len(packet) < start:
+        return None
+    return packet[start : start + (packet[i + 1] << 8 | packet[i + 2])]
+
+
+class PacketGuard:
+    """A broker connection's socket as the MQTT client reads it: whole packets that pass.
+
+    `admit(packet, start)` sees each whole packet that fits (its first byte is its type)
+    and its offset in the stream; False drops it. The client's other calls on the socket
+    (send, fileno, close, ...) pass straight through.
+    """
+
+    def __init__(
+        self,
+        sock,
+        max_bytes: int,
+        admit: Callable[[bytes, int], bool],
+        counts: dict[str, int],
+    ) -> None:
+        self._sock = sock
+        self.max_bytes = max_bytes
+        self._admit = admit
+        self._counts = counts  # counts["oversize"]: packets skipped unread
+        self._buf = bytearray()
+        self._out = b""  # the packet being handed to the client, from _out_at on
+        self._out_at = 0
+        self._skip = 0  # bytes of an oversize packet still to come
+        self.taken = 0  # stream offset of _buf's first byte
+        self.received = 0  # bytes read from the socket
+
+    def __getattr__(self, name: str):
+        return getattr(self._sock, name)
+
+    def recv(self, bufsize: int) -> bytes:
+        if self._out_at >= len(self._out):
+            self._out, self._out_at = self._next(), 0
+        chunk = self._out[self._out_at : self._out_at + bufsize]
+        self._out_at += len(chunk)
+        return chunk
+
+    def pending(self) -> int:
+        """Bytes the client can read now without waiting for the socket (the MQTT client asks
+        this of a TLS socket): a whole packet in the buffer, or TLS's own decrypted bytes."""
+        inner = self._sock.pending() if hasattr(self._sock, "pending") else 0
+        return inner + (len(self._buf) if self._buf and self._whole() else 0)
+
+    def horizon(self) -> int:
+        """The stream offset just past every byte this machine has received so far: read
+        by the guard, or waiting in the kernel's socket buffer (or in TLS's)."""
+        queued = 0
+        with contextlib.suppress(OSError, ValueError):
+            raw = fcntl.ioctl(self._sock.fileno(), termios.FIONREAD, b"\0\0\0\0")
+            queued = struct.unpack("i", raw)[0]
+        inner = self._sock.pending() if hasattr(self._sock, "pending") else 0
+        return self.received + queued + inner
+
+    # -- framing --
+
+    def _next(self) -> bytes:
+        """The next packet that passes; b"" at the end of the stream. Raises BlockingIOError
+        (or TLS's want-read) when no whole packet has arrived yet: the client tries later."""
+        while True:
+            start = self.taken
+            packet = self._cut()
+            if packet is not None:
+                if self._admit(packet, start):
+                    return packet
+                continue
+            data = self._sock.recv(SKIP_BYTES if self._skip else READ_BYTES)
+            if not data:
+                return b""
+            self.received += len(data)
+            self._buf += data
+
+    def _head(self) -> tuple[int, int] | None:
+        """(header bytes, packet bytes) of the packet at the buffer's start, once known."""
+        buf = self._buf
+        length, shift = 0, 0
+        for i in range(1, min(len(buf), 5)):
+            byte = buf[i]
+            length |= (byte & 0x7F) << shift
+            if not byte & 0x80:
+                return i + 1, i + 1 + length
+            shift += 7
+        if len(buf) >= 5:
+            raise ConnectionResetError("malformed MQTT packet length from the broker")
+        return None
+
+    def _whole(self) -> bool:
+        if self._skip:
+            return True
+        head = self._head()
+        return head is not None and (head[1] > self.max_bytes or len(self._buf) >= head[1])
+
+    def _cut(self) -> bytes | None:
+        buf = self._buf
+        if self._skip:
+            n = min(self._skip, len(buf))
+            del buf[:n]
+            self.taken += n
+            self._skip -= n
+            if self._skip:
+                return None
+        head = self._head()
+        if head is None:
+            return None
+        total = head[1]
+        if total > self.max_bytes:
+            self._counts["oversize"] += 1
+            self._skip = total
+            return self._cut()
+        if len(buf) < total:
+            return None
+        packet = bytes(buf[:total])
+        del buf[:total]
+        self.taken += total
+        return packet
+
+
+class CommandQueue(asyncio.Queue):
+    """The decoded messages waiting for the bridge, at most `limit` of them.
+
+    `kind(message)` names each one ("drive", "mode", ...). When the queue is full the
+    oldest drive goes (else the oldest message), counted in counts["full"]."""
+
+    def __init__(
+        self, maxsize: int = 0, *, limit: int, kind: Callable, counts: dict[str, int]
+    ) -> None:
+        self._limit = limit
+        self._kind = kind
+        self._counts = counts
+        super().__init__(0)  # never "full" to the client: the bound is ours, and it drops
+
+    def _init(self, maxsize: int) -> None:
+        self._queue: collections.deque = collections.deque()
+
+    def _put(self, item) -> None:
+        queue = self._queue
+        if len(queue) >= self._limit:
+            victim = next((m for m in queue if self._kind(m) == "drive"), queue[0])
+            queue.remove(victim)
+            self._counts["full"] += 1
+        queue.append(item)
+
+    def _get(self):
+        return self._queue.popleft()
+
+    def purge(self, kinds: set[str]) -> int:
+        """Drops the waiting messages of these kinds; returns how many."""
+        kept = [m for m in self._queue if self._kind(m) not in kinds]
+        dropped = len(self._queue) - len(kept)
+        self._queue.clear()
+        self._queue.extend(kept)
+        return dropped
+
+
+# -- who can reach the broker --
+
+
+def is_loopback(address: str) -> bool:
+    try:
+        return ipaddress.ip_address(address.partition("%")[0]).is_loopback
+    except ValueError:
+        return False
+
+
+def local_addresses(proc: Path = Path("/proc/net")) -> list[str]:
+    """This machine's own addresses beyond loopback (IPv6 link-local ones with their %zone).
+
+    Linux lists them in /proc; elsewhere the host name's addresses stand in."""
+    found: list[str] = []
+    with contextlib.suppress(OSError):
+        last = ""
+        for line in (proc / "fib_trie").read_text().splitlines():
+            text = line.strip()
+            if text.startswith(("|--", "+--")):
+                last = text[3:].strip().split("/")[0]
+            elif text.startswith("/32 host LOCAL") and last:
+                found.append(last)
+    with contextlib.suppress(OSError):
+        for line in (proc / "if_inet6").read_text().splitlines():
+            fields = line.split()
+            if len(fields) < 6:
+                continue
+            address = str(ipaddress.IPv6Address(bytes.fromhex(fields[0])))
+            found.append(f"{address}%{fields[5]}" if int(fields[3], 16) == 0x20 else address)
+    if not found:
+        with contextlib.suppress(OSError):
+            found = [info[4][0] for info in socket.getaddrinfo(socket.gethostname(), None)]
+    return sorted({a for a in found if not is_loopback(a)})
+
+
+async def _accepts(address: str, port: int) -> bool:
+    loop = asyncio.get_running_loop()
+    try:
+        infos = await loop.getaddrinfo(address, port, type=socket.SOCK_STREAM)
+    except OSError:
+        return False
+    family, kind, proto, _, sockaddr = infos[0]
+    with socket.socket(family, kind, proto) as s:
+        s.setblocking(False)
+        try:
+            async with asyncio.timeout(PROBE_TIMEOUT_S):
+                await loop.sock_connect(s, sockaddr)
+        except (OSError, TimeoutError):
+            return False
+    return True
+
+
+async def listening_beyond_loopback(
+    peer: str, port: int, addresses: list[str] | None = None
+) -> str | None:
+    """Where the broker takes connections from other machines, or None if only on loopback.
+
+    `peer` is the address the bridge's connection reached; the broker's port is then
+    tried on each of this machine's own addresses (`local_addresses()` unless given)."""
+    if not is_loopback(peer):
+        return peer
+    addresses = local_addresses() if addresses is None else addresses
+    answers = await asyncio.gather(*(_accepts(a, port) for a in addresses))
+    for address, accepted in zip(addresses, answers, strict=True):
+        if accepted:
+            return address
+    return None
