@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import hmac
 import json
 import logging
@@ -649,6 +650,73 @@ async def _sender(car: Car, client: Client, texts: TelemetryText) -> None:
         woken.cancel()
 
 
+# -- the receive path: each message at once, and a stop before the drives it overtook --
+
+# What a stop makes void when it is waiting behind them: whatever would move the car.
+STOP_DROPS = frozenset({"drive", "heartbeat", "mode", "autopilot"})
+_NOW = 1e-9  # a receive timeout that takes what is waiting and never waits for more
+_ENDS = (WSMsgType.CLOSE, WSMsgType.CLOSING, WSMsgType.CLOSED, WSMsgType.ERROR)
+
+
+def _read(msg) -> dict | Refused:
+    """A message parsed, or the refusal to answer it with."""
+    if msg.type == WSMsgType.TEXT:
+        try:
+            return _parse(msg.data)
+        except Refused as exc:
+            return exc
+    return Refused(codes.BAD_MESSAGE, "binary messages are not accepted; send JSON text")
+
+
+def stop_first(items: list[dict | Refused]) -> list[dict | Refused]:
+    """Messages that were waiting together, in the order to carry them out: the last stop
+    among them first; the drives, heartbeats, mode and autopilot changes before it dropped
+    (the stop voids them); everything else in the order it came."""
+    last = next((i for i in range(len(items) - 1, -1, -1) if _kind(items[i]) == "stop"), None)
+    if last is None:
+        return items
+    before = [m for m in items[:last] if _kind(m) not in STOP_DROPS and _kind(m) != "stop"]
+    return [items[last], *before, *items[last + 1 :]]
+
+
+def _kind(item: dict | Refused) -> str | None:
+    return None if isinstance(item, Refused) else item["type"]
+
+
+async def _messages(ws: web.WebSocketResponse):
+    """The websocket's messages, parsed, as lists to carry out in order: each message the
+    moment it arrives (a lone drive waits for nothing), then, together, the ones that were
+    already waiting behind it, in `stop_first` order. Ends when the websocket does."""
+    while True:
+        msg = await ws.receive()
+        if msg.type in _ENDS:
+            return
+        yield [_read(msg)]
+        waiting: list[dict | Refused] = []
+        while True:  # as many as aiohttp holds parsed: its buffer is bounded (flow control)
+            try:
+                msg = await ws.receive(timeout=_NOW)
+            except TimeoutError:
+                break
+            if msg.type in _ENDS:
+                yield stop_first(waiting)
+                return
+            waiting.append(_read(msg))
+        if waiting:
+            yield stop_first(waiting)
+
+
+async def _carry_out(car: Car, client: Client, item: dict | Refused) -> None:
+    kind = None
+    try:
+        if isinstance(item, Refused):
+            raise item
+        kind = item["type"]
+        await _handle(car, client, item)
+    except Refused as exc:
+        client.send({"type": "error", "code": exc.code, "error": exc.text, "about": kind})
+
+
 async def websocket(request: web.Request) -> web.StreamResponse:
     car = _car(request)
     if not _same_origin(request):
@@ -665,28 +733,10 @@ async def websocket(request: web.Request) -> web.StreamResponse:
         _sender(car, client, request.app[SITE].telemetry), name=f"sender-{client.session.id}"
     )
     try:
-        async for msg in ws:
-            if msg.type == WSMsgType.TEXT:
-                kind = None
-                try:
-                    parsed = _parse(msg.data)
-                    kind = parsed["type"]
-                    await _handle(car, client, parsed)
-                except Refused as exc:
-                    client.send(
-                        {"type": "error", "code": exc.code, "error": exc.text, "about": kind}
-                    )
-            elif msg.type == WSMsgType.BINARY:
-                client.send(
-                    {
-                        "type": "error",
-                        "code": codes.BAD_MESSAGE,
-                        "error": "binary messages are not accepted; send JSON text",
-                        "about": None,
-                    }
-                )
-            elif msg.type == WSMsgType.ERROR:
-                break
+        async with contextlib.aclosing(_messages(ws)) as messages:
+            async for items in messages:
+                for item in items:
+                    await _carry_out(car, client, item)
     finally:
         clients.discard(client)
         unsubscribe()
