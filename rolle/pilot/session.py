@@ -9,6 +9,14 @@ own command timeout would. When the car latches its throttle (a stop or a
 failsafe), the link disarms: the Pilot's throttle stays 0 until centred.
 A press of the steering stick asks the car for the other mode (`toggle_mode`).
 
+The reader thread parses the lines itself and hands the loop only readings that
+matter (`_Inbox`): a port that sends far more than the Pilot's 50 a second (a broken
+board, a hostile device) cannot flood the loop. Readings that change nothing but the
+sticks collapse into the newest while the loop is busy; one that changes a button,
+a fault, a press count, or the throttle's centred or the sticks' takeover state, is
+always kept, in order. When too many such wait, the thread stops reading the port
+until the loop has taken them.
+
 `rolle pilot` gives it a car behind a websocket (transmitter.py); the daemon
 gives it a car API session (local.py). Same code, same failsafe.
 """
@@ -26,11 +34,22 @@ import serial
 
 from rolle.car import codes
 from rolle.errors import UserError
-from rolle.pilot.link import Drive, MarkLap, PilotLink, Stop, ToggleMode, ToggleRecord
+from rolle.pilot.link import (
+    CENTRED,
+    TAKEOVER_END,
+    TAKEOVER_START,
+    Drive,
+    MarkLap,
+    PilotLink,
+    Stop,
+    ToggleMode,
+    ToggleRecord,
+)
 from rolle.pilot.protocol import (
     VERSION,
     VERSIONS,
     Info,
+    LineError,
     LineReader,
     Reading,
     Status,
@@ -40,6 +59,8 @@ from rolle.pilot.protocol import (
 
 READ_TIMEOUT_S = 0.1  # how long a blocked read may delay closing the port
 WRITE_TIMEOUT_S = 0.5
+INBOX_MAX = 16  # kept readings waiting for the loop; beyond, the reader thread waits
+FULL_PAUSE_S = 0.02  # after a full batch the loop takes the next one this much later
 
 
 class Car(Protocol):
@@ -137,18 +158,90 @@ def _why(exc: BaseException) -> str:
     return text.splitlines()[0]
 
 
+def _key(r: Reading) -> tuple:
+    """What a reading means to the link, beyond the sticks' exact values: readings with
+    equal keys one after another differ only in where the sticks are."""
+    pushed = max(abs(r.steering), abs(r.throttle))
+    tier = 2 if pushed >= TAKEOVER_START else 1 if pushed >= TAKEOVER_END else 0
+    return (r.buttons, r.faults, r.taps, r.laps, r.modes, abs(r.throttle) < CENTRED, tier)
+
+
+class _Inbox:
+    """What the reader thread has for the loop, in order: the readings that matter.
+
+    A reading with the same `_key` as the one before it replaces that one if it is
+    still waiting: of each run of readings that differ only in the sticks, the loop
+    sees the newest (the link sees every change of key, with the newest sticks). Info
+    lines are kept. `wake()` asks the loop, from the thread, to call `take()`; it is
+    called once per batch."""
+
+    def __init__(self, wake: Callable[[], None]) -> None:
+        self._cond = threading.Condition()
+        self._items: list[Reading | Info] = []
+        self._wake = wake
+        self._asked = False
+        self._last_key: tuple | None = None
+        self.closed = False
+        self.collapsed = 0  # readings replaced by a newer one before the loop saw them
+        self.counts: dict[str, int] = {}  # the line counts as the thread last left them
+        self.last_error: LineError | None = None
+
+    def put(self, messages: list, lines: LineReader) -> None:
+        """From the thread: one chunk's messages (Status lines are echoes: not ours)."""
+        wake = False
+        with self._cond:
+            self.counts = dict(lines.counts)
+            self.last_error = lines.last_error
+            for msg in messages:
+                if isinstance(msg, Reading):
+                    key = _key(msg)
+                    same, self._last_key = key == self._last_key, key
+                    if same and self._items and isinstance(self._items[-1], Reading):
+                        self._items[-1] = msg
+                        self.collapsed += 1
+                        continue
+                elif not isinstance(msg, Info):
+                    continue
+                while len(self._items) >= INBOX_MAX and not self.closed:
+                    self._cond.wait(0.1)
+                if self.closed:
+                    return
+                self._items.append(msg)
+                if not self._asked:
+                    self._asked = wake = True
+        if wake:
+            self._wake()
+
+    def take(self) -> list[Reading | Info]:
+        """From the loop: everything waiting. After a full batch `wake` stays quiet: the
+        loop takes the next one itself, a little later."""
+        with self._cond:
+            items, self._items = self._items, []
+            self._asked = len(items) >= INBOX_MAX
+            self._cond.notify_all()
+        return items
+
+    def close(self) -> None:
+        with self._cond:
+            self.closed = True
+            self._cond.notify_all()
+
+
 class _Reader(threading.Thread):
-    """Blocking reads in a thread; every chunk and the final error go to the loop."""
+    """Blocking reads and the line parsing in a thread; the loop gets what `_Inbox` keeps,
+    and the final error."""
 
     def __init__(
         self,
         ser: serial.SerialBase,
-        on_data: Callable[[bytes], None],
+        lines: LineReader,
+        inbox: _Inbox,
         on_error: Callable[[BaseException], None],
     ) -> None:
         super().__init__(name=f"pilot-reader {ser.port}", daemon=True)
         self.ser = ser
-        self.on_data = on_data
+        self.lines = lines
+        self.inbox = inbox
         self.on_error = on_error
         self._stopping = threading.Event()
 
@@ -157,7 +250,7 @@ class _Reader(threading.Thread):
             while not self._stopping.is_set():
                 data = self.ser.read(self.ser.in_waiting or 1)
                 if data:
-                    self.on_data(data)
+                    self.inbox.put(self.lines.feed(data), self.lines)
         except Exception as exc:
             if self._stopping.is_set():
                 return
@@ -168,6 +261,7 @@ class _Reader(threading.Thread):
 
     def stop(self) -> None:
         self._stopping.set()
+        self.inbox.close()
         with contextlib.suppress(Exception):
             self.ser.cancel_read()
         self.join(timeout=1.0)
@@ -207,6 +301,7 @@ class PilotSession:
         self._told_version = False
         self._car_was_latched = False
         self.pilot_version = VERSION  # the protocol the Pilot last spoke; status lines use it
+        self._inbox: _Inbox | None = None  # the open port's, from its reader thread
 
     # -- the outer loop: open, pump, and reopen --
 
@@ -262,10 +357,13 @@ class PilotSession:
             if not failed.done():
                 failed.set_exception(exc)
 
+        def wake() -> None:
+            with contextlib.suppress(RuntimeError):  # the loop may be gone already
+                loop.call_soon_threadsafe(self._on_batch)
+
+        self._inbox = _Inbox(wake)
         reader = _Reader(
-            ser,
-            lambda data: loop.call_soon_threadsafe(self._on_data, data),
-            lambda exc: loop.call_soon_threadsafe(fail, exc),
+            ser, self.lines, self._inbox, lambda exc: loop.call_soon_threadsafe(fail, exc)
         )
         self.open, self.live = True, False
         self.link.reset()
@@ -290,9 +388,10 @@ class PilotSession:
                     and now - opened > self.no_lines_warn_s
                 ):
                     warned_no_lines = True
+                    bad = sum(n for k, n in self._inbox.counts.items() if k != "good")
                     self.say(
                         f"Pilot: no valid line from {self.port} in {self.no_lines_warn_s:g} s "
-                        f"({self.lines.bad} bad): is it a RollE Pilot, at {self.baud} baud?"
+                        f"({bad} bad): is it a RollE Pilot, at {self.baud} baud?"
                     )
                 self._report_bad_lines(now)
                 if now >= next_status:
@@ -317,16 +416,21 @@ class PilotSession:
 
     # -- on the loop, as bytes arrive --
 
-    def _on_data(self, data: bytes) -> None:
-        if not self.open:
-            return  # a chunk that was in flight when the port closed
-        for msg in self.lines.feed(data):
+    def _on_batch(self) -> None:
+        inbox = self._inbox
+        if inbox is None:
+            return
+        items = inbox.take()
+        if len(items) >= INBOX_MAX:  # a flood of readings that matter: pace the loop
+            asyncio.get_running_loop().call_later(FULL_PAUSE_S, self._on_batch)
+        for msg in items:
+            if not self.open or inbox is not self._inbox:
+                return  # in flight when the port closed
             if isinstance(msg, Reading):
                 self._on_reading(msg)
-            elif isinstance(msg, Info):
+            else:
                 self.say(f"Pilot says: {msg.text}")
                 self.link.reset()  # it announces itself when it starts: its counts begin at 0
-            # a Status line here is an echo (loopback) or a second host: not ours to obey
 
     def _on_reading(self, reading: Reading) -> None:
         loop = asyncio.get_running_loop()
@@ -369,7 +473,9 @@ class PilotSession:
                 self.car.toggle_mode()
 
     def _report_bad_lines(self, now: float) -> None:
-        err = self.lines.last_error
+        # The reader thread counts; its last snapshot is read here, not the live counter.
+        counts = self._inbox.counts if self._inbox is not None else {}
+        err = self._inbox.last_error if self._inbox is not None else None
         if err is not None and err.reason == "version" and not self._told_version:
             self._told_version = True
             spoken = " and ".join(f"v{v}" for v in VERSIONS)
@@ -377,11 +483,9 @@ class PilotSession:
                 f"Pilot: it speaks protocol v{err.version}, this rolle speaks {spoken}: "
                 "flash firmware/ from this rolle, or update rolle"
             )
-        bad = self.lines.bad
+        bad = sum(n for k, n in counts.items() if k != "good")
         if bad > self._reported_bad and now >= self._next_bad_report:
-            counts = ", ".join(
-                f"{k} {n}" for k, n in sorted(self.lines.counts.items()) if k != "good"
-            )
-            self.say(f"Pilot: dropped {bad - self._reported_bad} bad lines ({counts} in all)")
+            said = ", ".join(f"{k} {n}" for k, n in sorted(counts.items()) if k != "good")
+            self.say(f"Pilot: dropped {bad - self._reported_bad} bad lines ({said} in all)")
             self._reported_bad = bad
             self._next_bad_report = now + 5.0

@@ -1,0 +1,143 @@
+"""A serial port that sends far more readings than a Pilot: the loop gets only what matters.
+
+The session's reader thread parses the lines and keeps, for the loop, the newest of
+the readings that change nothing but the sticks, and every reading that changes a
+button, a fault, a press count, or the throttle's centre. The floods below are
+written in one go while the test holds the loop, so the thread has read them all
+before the loop takes any: the outcome does not depend on timing.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from test_pilot_session import FakeCar, FakePilot, Plug, TapPort, session_running, until
+
+from rolle.pilot.protocol import BUTTON_STOP, Info, LineReader, Reading, format_reading
+from rolle.pilot.session import INBOX_MAX, _Inbox
+
+
+class FloodPort(TapPort):
+    """A port whose Pilot side takes any amount at once (loop:// holds 4 KiB)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.data = bytearray()
+        self.cond = threading.Condition()
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self.data)
+
+    def read(self, n: int) -> bytes:
+        with self.cond:
+            if not self.data:
+                self.cond.wait(0.1)
+            out = bytes(self.data[:n])
+            del self.data[:n]
+            return out
+
+    def cancel_read(self) -> None:
+        with self.cond:
+            self.cond.notify_all()
+
+    def pilot_writes(self, data: bytes) -> None:
+        with self.cond:
+            self.data += data
+            self.cond.notify_all()
+
+
+class FloodPlug(Plug):
+    def __call__(self, port: str, baud: int) -> TapPort:
+        self.ports.append(FloodPort())
+        return self.ports[-1]
+
+
+def flood(pilot: FakePilot, n: int, steering=None, throttle=0.3, buttons=0) -> bytes:
+    out = []
+    for i in range(n):
+        s = (i % 100) / 100 if steering is None else steering
+        out.append(format_reading(Reading(pilot.seq % 256, s, throttle, buttons, 0, 0, 0, 0)))
+        pilot.seq += 1
+    return b"".join(out)
+
+
+def r(steering=0.0, throttle=0.0, buttons=0, taps=0) -> Reading:
+    return Reading(0, steering, throttle, buttons, 0, taps, 0, 0)
+
+
+def test_the_inbox_keeps_the_newest_drive_and_every_reading_that_changes_something():
+    woken = []
+    inbox = _Inbox(lambda: woken.append(1))
+    lines = LineReader()
+    pushed = [r(0.1 * i, 0.5) for i in range(5)]
+    inbox.put([r(), *pushed, r(0.2, 0.5, BUTTON_STOP), r(0.3, 0.5), r(0.4, 0.5)], lines)
+    inbox.put([r(0.5, 0.5, taps=1), Info("hello"), r(0.6, 0.0), r(0.7, 0.0)], lines)
+    assert woken == [1]  # once a batch
+    assert inbox.take() == [
+        r(),  # the first reading
+        pushed[4],  # pushed off centre: the newest of that run
+        r(0.2, 0.5, BUTTON_STOP),  # stop pressed
+        r(0.4, 0.5),  # stop let go (the newest of that run: 0.3 went)
+        r(0.5, 0.5, taps=1),  # a press counted
+        Info("hello"),
+        r(0.7, 0.0),  # centred again
+    ]
+    assert inbox.collapsed == 6
+    inbox.put([r(0.8, 0.0)], lines)  # after a take the next reading is news again
+    assert inbox.take() == [r(0.8, 0.0)] and woken == [1, 1]
+
+
+def test_a_full_inbox_holds_the_reader_until_the_loop_takes():
+    inbox = _Inbox(lambda: None)
+    lines = LineReader()
+    events = [r(buttons=i % 2) for i in range(INBOX_MAX + 3)]  # every one a change
+    writer = threading.Thread(target=inbox.put, args=(events, lines))
+    writer.start()
+    time.sleep(0.2)
+    assert writer.is_alive()  # waiting: nothing was dropped
+    got = inbox.take()
+    writer.join(2)
+    assert not writer.is_alive()
+    assert got + inbox.take() == events
+
+
+async def test_a_flood_of_readings_reaches_the_car_as_its_newest_reading():
+    car, plug, pilot = FakeCar(), FloodPlug(), FakePilot()
+    async with session_running(car, plug, silence_s=5.0):  # the test holds the loop
+        port = await plug.port()
+        await pilot.send(port, 3)  # centred: armed
+        await pilot.send(port, 2, throttle=0.3)
+        await until(lambda: car.drives()[-1:] == [(0.0, 0.3)])
+        before = len(car.drives())
+        port.pilot_writes(flood(pilot, 5000, steering=None, throttle=0.3))
+        time.sleep(0.5)  # the loop is held; the reader thread reads it all
+        await pilot.send(port, 2, steering=0.5, throttle=0.3)
+        await until(lambda: car.drives()[-1:] == [(0.5, 0.3)])
+    drives = car.drives()[before:]
+    assert len(drives) <= 5, f"{len(drives)} drives for one flood"
+    assert drives[0] == (0.99, 0.3)  # the flood's newest
+
+
+async def test_a_stop_press_and_an_arming_centre_inside_a_flood_are_never_dropped():
+    car, plug, pilot = FakeCar(), FloodPlug(), FakePilot()
+    async with session_running(car, plug, silence_s=5.0):  # the test holds the loop
+        port = await plug.port()
+        await pilot.send(port, 3, throttle=0.5)  # held at connect: not armed, throttle 0
+        await until(lambda: len(car.drives()) == 3)
+        assert car.drives()[-1] == (0.0, 0.0)
+        port.pilot_writes(
+            flood(pilot, 2000, throttle=0.5)
+            + flood(pilot, 1, steering=0.0, throttle=0.0)  # centred: the link arms
+            + flood(pilot, 2000, throttle=0.5)  # ... so the throttle drives
+            + flood(pilot, 3, steering=0.0, throttle=0.5, buttons=BUTTON_STOP)
+            + flood(pilot, 2000, throttle=0.5)  # disarmed by the stop: throttle 0
+        )
+        time.sleep(0.5)
+        await until(lambda: car.drives()[-1:] == [(0.99, 0.0)])
+    assert len(car.named("stop")) == 1
+    throttles = [t for _, t in car.drives()[3:]]
+    assert 0.5 in throttles  # armed by the one centred reading among 6,003
+    assert throttles[-1] == 0.0
+    assert len(throttles) <= 12, f"{len(throttles)} drives for one flood"
