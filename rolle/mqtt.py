@@ -406,7 +406,10 @@ class Bridge:
             identifier = f"{identifier[:124]}/stop"  # a broker drops the older of two equal ids
 
         def queue(maxsize: int = 0) -> CommandQueue:  # aiomqtt's queue_type: called once, here
-            made = CommandQueue(limit=QUEUE, kind=self._kind, counts=self.dropped)
+            # A stop is carried out the moment the client has decoded it, in the callback
+            # that read it off the socket, not a loop iteration or two later.
+            act = self._message if link == "stop" else None
+            made = CommandQueue(limit=QUEUE, kind=self._kind, counts=self.dropped, act=act)
             if link == "main":
                 self.queue = made
             return made
@@ -512,12 +515,17 @@ class Bridge:
         raise aiomqtt.MqttError("the link ended")
 
     async def _read(self, client: aiomqtt.Client) -> None:
+        """The connection's messages, in order (none on the stop connection: its queue acts
+        at once); raises MqttError when the connection drops."""
         async for message in client.messages:
             _check_cancel()
-            payload = message.payload
-            if not isinstance(payload, bytes):
-                payload = b"" if payload is None else str(payload).encode()
-            self.handle(str(message.topic), payload, bool(message.retain))
+            self._message(message)
+
+    def _message(self, message: aiomqtt.Message) -> None:
+        payload = message.payload
+        if not isinstance(payload, bytes):
+            payload = b"" if payload is None else str(payload).encode()
+        self.handle(str(message.topic), payload, bool(message.retain))
 
     async def _write(self, client: aiomqtt.Client) -> None:
         """Errors and notices as they come, and the retained status when it changes."""

@@ -189,20 +189,31 @@ class CommandQueue(asyncio.Queue):
     """The decoded messages waiting for the bridge, at most `limit` of them.
 
     `kind(message)` names each one ("drive", "mode", ...). When the queue is full the
-    oldest drive goes (else the oldest message), counted in counts["full"]."""
+    oldest drive goes (else the oldest message), counted in counts["full"]. With `act`,
+    nothing waits: each message is handed to act(message) as it is put."""
 
     def __init__(
-        self, maxsize: int = 0, *, limit: int, kind: Callable, counts: dict[str, int]
+        self,
+        maxsize: int = 0,
+        *,
+        limit: int,
+        kind: Callable,
+        counts: dict[str, int],
+        act: Callable | None = None,
     ) -> None:
         self._limit = limit
         self._kind = kind
         self._counts = counts
+        self._act = act
         super().__init__(0)  # never "full" to the client: the bound is ours, and it drops
 
     def _init(self, maxsize: int) -> None:
         self._queue: collections.deque = collections.deque()
 
     def _put(self, item) -> None:
+        if self._act is not None:
+            self._act(item)
+            return
         queue = self._queue
         if len(queue) >= self._limit:
             victim = next((m for m in queue if self._kind(m) == "drive"), queue[0])
