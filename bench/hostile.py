@@ -53,6 +53,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT / "tests"))
 
+import hostile_pilots  # noqa: E402  (the MQTT and serial Pilot attacks)
 from control_latency import percentile, start_daemon_thread  # noqa: E402
 from serve import TOKEN  # noqa: E402
 
@@ -379,7 +380,8 @@ def main() -> None:
     ap.add_argument("--messages", type=int, default=1000, help="drive messages (default 1000)")
     ap.add_argument("--stops", type=int, default=50, help="Stops per scenario (default 50)")
     ap.add_argument("--kills", type=int, default=5, help="SIGKILLs to time (default 5)")
-    ap.add_argument("--only", choices=[*SCENARIOS, "kill"], help="one scenario (default: all)")
+    ap.add_argument("--only", choices=[*SCENARIOS, "kill", *hostile_pilots.ATTACKS],
+                    help="one scenario (default: all)")  # fmt: skip
     ap.add_argument(
         "--nofile",
         type=int,
@@ -388,6 +390,7 @@ def main() -> None:
     )
     ap.add_argument("--load", nargs=3, metavar=("KIND", "URL", "N"), help=argparse.SUPPRESS)
     ap.add_argument("--probe", nargs=3, metavar=("URL", "M", "S"), help=argparse.SUPPRESS)
+    hostile_pilots.add_arguments(ap)
     args = ap.parse_args()
     if args.probe:
         url, m, n = args.probe
@@ -399,8 +402,11 @@ def main() -> None:
         return
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(args.nofile, hard), hard))
-    names = [args.only] if args.only else [*SCENARIOS, "kill"]
+    names = [args.only] if args.only else [*SCENARIOS, "kill", *hostile_pilots.ATTACKS]
     for name in names:
+        if name in hostile_pilots.ATTACKS:
+            print(json.dumps({"scenario": name, **hostile_pilots.ATTACKS[name](args)}), flush=True)
+            continue
         row = kill_to_neutral(args.kills) if name == "kill" else scenario(name, args)
         print(json.dumps({"scenario": name, **row} if name == "kill" else row), flush=True)
 
