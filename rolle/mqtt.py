@@ -227,16 +227,17 @@ class Bridge:
         self.queue: CommandQueue | None = None  # the main connection's, while it is up
         self.guard: PacketGuard | None = None  # the main connection's socket, likewise
         self._fence = 0  # main-stream bytes received before the latest stop
+        drives, commands = (
+            Bucket(DRIVE_RATE_HZ, DRIVE_BURST),
+            Bucket(COMMAND_RATE_HZ, COMMAND_BURST),
+        )
         self._buckets = {
-            "drive": Bucket(DRIVE_RATE_HZ, DRIVE_BURST),
-            "takeover": Bucket(DRIVE_RATE_HZ, DRIVE_BURST),
-            "mode": Bucket(COMMAND_RATE_HZ, COMMAND_BURST),
-            "command": Bucket(COMMAND_RATE_HZ, COMMAND_BURST),
+            "drive": drives,
+            "takeover": drives,  # one drive stream
+            "mode": commands,
+            "command": commands,
             "stop": Bucket(STOP_RATE_HZ, STOP_BURST),
         }
-        self._buckets["takeover"] = self._buckets["drive"]  # one drive stream
-        self._buckets["mode"] = self._buckets["command"]
-        self._link_state: dict = {}
 
     def topic(self, name: str) -> str:
         return self.prefix + name
@@ -294,20 +295,32 @@ class Bridge:
         return self.kinds.get(message.topic.value)
 
     def _admit(self, link: str, packet: bytes, start: int) -> bool:
-        """The guard's question for each whole packet from the broker: pass it on?"""
+        """The guard's question for each whole packet from the broker: pass it on?
+
+        A QoS 1 publish always passes: the client must acknowledge it, or the broker,
+        with enough unacknowledged, sends no more (stops included). `_decoded` limits those."""
         topic = publish_topic(packet)
-        if topic is None:
-            return True  # the protocol's own packets (acks, pings) always pass
+        if topic is None or packet[0] & 0x06:
+            return True  # the protocol's own packets (acks, pings), and QoS 1 publishes
         kind = self._raw_kinds.get(topic)
         if kind is None:
             return True  # not ours to limit: answered as an unknown topic, once decoded
         if link == "main" and kind in STOP_DROPS and start < self._fence:
             self.dropped["stopped"] += 1  # it was on its way before the latest stop
             return False
-        if not self._buckets[kind].take():
-            self.dropped["rate"] += 1
-            return False
-        return True
+        return self._within_rate(kind)
+
+    def _decoded(self, message: aiomqtt.Message) -> bool:
+        """The queue's question for each decoded message (acknowledged): keep it? Only QoS 1
+        ones are asked here; the guard limited the others before they were decoded."""
+        kind = self._kind(message)
+        return not message.qos or kind is None or self._within_rate(kind)
+
+    def _within_rate(self, kind: str) -> bool:
+        if self._buckets[kind].take():
+            return True
+        self.dropped["rate"] += 1
+        return False
 
     # -- out --
 
@@ -326,11 +339,11 @@ class Bridge:
         return json.dumps({**self.car.snapshot(), "online": True, "t": round(time.time(), 3)})
 
     def _link(self, state: str, reason: str = "") -> None:
-        # One dict, kept: the drop counts in it stay current without another call.
-        self._link_state = {"state": state, "broker": self.url, "dropped": self.dropped}
+        # The drop counts are one dict, shared: they stay current without another call.
+        link = {"state": state, "broker": self.url, "dropped": self.dropped}
         if reason:
-            self._link_state["reason"] = reason
-        self.car.set_link("mqtt", self._link_state)
+            link["reason"] = reason
+        self.car.set_link("mqtt", link)
 
     def _log_drops(self) -> None:
         new = {k: n - self._logged_drops[k] for k, n in self.dropped.items()}
@@ -409,7 +422,9 @@ class Bridge:
             # A stop is carried out the moment the client has decoded it, in the callback
             # that read it off the socket, not a loop iteration or two later.
             act = self._message if link == "stop" else None
-            made = CommandQueue(limit=QUEUE, kind=self._kind, counts=self.dropped, act=act)
+            made = CommandQueue(
+                limit=QUEUE, kind=self._kind, counts=self.dropped, act=act, keep=self._decoded
+            )
             if link == "main":
                 self.queue = made
             return made

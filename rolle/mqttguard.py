@@ -188,9 +188,10 @@ class PacketGuard:
 class CommandQueue(asyncio.Queue):
     """The decoded messages waiting for the bridge, at most `limit` of them.
 
-    `kind(message)` names each one ("drive", "mode", ...). When the queue is full the
-    oldest drive goes (else the oldest message), counted in counts["full"]. With `act`,
-    nothing waits: each message is handed to act(message) as it is put."""
+    `kind(message)` names each one ("drive", "mode", ...). A message `keep(message)`
+    refuses is dropped as it is put. When the queue is full the oldest drive goes (else
+    the oldest message), counted in counts["full"]. With `act`, nothing waits: each
+    message is handed to act(message) as it is put."""
 
     def __init__(
         self,
@@ -200,17 +201,21 @@ class CommandQueue(asyncio.Queue):
         kind: Callable,
         counts: dict[str, int],
         act: Callable | None = None,
+        keep: Callable = lambda message: True,
     ) -> None:
         self._limit = limit
         self._kind = kind
         self._counts = counts
         self._act = act
+        self._keep = keep
         super().__init__(0)  # never "full" to the client: the bound is ours, and it drops
 
     def _init(self, maxsize: int) -> None:
         self._queue: collections.deque = collections.deque()
 
     def _put(self, item) -> None:
+        if not self._keep(item):
+            return
         if self._act is not None:
             self._act(item)
             return

@@ -8,6 +8,7 @@ takes them. The guards themselves (rolle/mqttguard.py) are tested alone first.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import time
 
@@ -61,6 +62,29 @@ def test_publish_topic_reads_the_topic_of_a_whole_publish_only():
     assert publish_topic(mqtt_publish("a/b", b"0.5")) == b"a/b"
     assert publish_topic(mqtt_publish("a/b", b"x" * 300, qos=1)) == b"a/b"  # two length bytes
     assert publish_topic(b"\x40\x02\x00\x01") is None  # a PUBACK
+
+
+class _Car:
+    def connect(self, kind, name):
+        return None
+
+
+def test_a_qos_1_publish_over_the_rate_is_acknowledged_then_dropped():
+    # A QoS 1 publish the guard dropped would never be acknowledged, and a broker sends
+    # no more QoS 1 messages (stops among them) once enough wait for their PUBACK.
+    bridge = Bridge(MqttConfig(broker="mqtt://127.0.0.1"), _Car())
+    stop_qos1 = mqtt_publish(P + "stop", b"1", qos=1)
+    stop_qos0 = mqtt_publish(P + "stop", b"1")
+
+    class Message:  # what aiomqtt decodes it to
+        topic = aiomqtt.Topic(P + "stop")
+        qos = 1
+
+    kept = [bridge._decoded(Message) for _ in range(100)]
+    assert kept.count(True) <= 25 and bridge.dropped["rate"] >= 75  # the bucket is empty now
+    assert bridge._admit("stop", stop_qos1, 0)  # passes on to be acknowledged...
+    assert not bridge._decoded(Message)  # ... and is dropped once it has been
+    assert not bridge._admit("stop", stop_qos0, 0)  # QoS 0: dropped unread
 
 
 class _Guarded:
@@ -259,28 +283,61 @@ async def test_an_oversize_publish_never_reaches_the_daemon_and_the_link_lives(
         assert d.car.links["mqtt"]["state"] == "connected"
 
 
+@contextlib.asynccontextmanager
+async def bridge_311(d, broker, prefix: str):
+    """A second bridge on the daemon's car, speaking MQTT 3.1.1: the broker is told no
+    size cap, and sends a 3.1.1 client only 20 QoS 1 messages it has not acknowledged."""
+    bridge = Bridge(MqttConfig(broker=broker.url, prefix=prefix), d.car)
+    bridge.protocol = aiomqtt.ProtocolVersion.V311
+    task = asyncio.create_task(bridge.run())
+    try:
+        await bridge_up(d)
+        yield bridge
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+
 @needs_mosquitto
 async def test_a_broker_that_sends_oversize_packets_anyway_has_them_skipped_unread(
     start_daemon, broker
 ):
-    # An MQTT 3.1.1 link: the broker is never told the size cap, so the guard must drop it.
     prefix = "RollE/v3/"
-    async with start_daemon(**LIGHT) as d:
-        bridge = Bridge(MqttConfig(broker=broker.url, prefix=prefix), d.car)
-        bridge.protocol = aiomqtt.ProtocolVersion.V311
-        task = asyncio.create_task(bridge.run())
+    async with start_daemon(**LIGHT) as d, bridge_311(d, broker, prefix) as bridge:
+        async with listening(broker, prefix + "error") as me:
+            await me.client.publish(prefix + "throttle", b"9" * 2_000_000)
+            await me.client.publish(prefix + "throttle", "0.3")
+            await wait_until(lambda: throttle_us(d) > d.cfg.throttle.neutral_us + 50)
+            assert me.on(prefix + "error") == []
+        assert bridge.dropped["oversize"] == 1
+        assert d.car.links["mqtt"]["state"] == "connected"
+
+
+@needs_mosquitto
+async def test_a_flood_of_stops_is_acknowledged_so_a_later_stop_still_arrives(start_daemon, broker):
+    # Stops over the rate limit must still be acknowledged, or the next real one never comes.
+    prefix = "RollE/v3/"
+    async with start_daemon(**LIGHT) as d, bridge_311(d, broker, prefix) as bridge:
+        neutral = d.cfg.throttle.neutral_us
+        pub = RawMqtt("127.0.0.1", broker.port, "flood")
+        bystander = RawMqtt("127.0.0.1", broker.port, "bystander")
         try:
-            await bridge_up(d)
-            async with listening(broker, prefix + "error") as me:
-                await me.client.publish(prefix + "throttle", b"9" * 2_000_000)
-                await me.client.publish(prefix + "throttle", "0.3")
-                await wait_until(lambda: throttle_us(d) > d.cfg.throttle.neutral_us + 50)
-                assert me.on(prefix + "error") == []
-            assert bridge.dropped["oversize"] == 1
-            assert d.car.links["mqtt"]["state"] == "connected"
+            stops = [
+                mqtt_publish(prefix + "stop", b"1", qos=1, packet_id=i + 1) for i in range(300)
+            ]
+            pub.send(b"".join(stops))  # far over the rate: most are dropped, all acknowledged
+            await wait_until(lambda: bridge.dropped["rate"] >= 200, timeout=10)
+            await asyncio.sleep(1.0)  # the stops' rate limit fills up again
+            drives = mqtt_publish(prefix + "throttle", b"0") + mqtt_publish(
+                prefix + "throttle", b"0.4"
+            )
+            pub.send(drives)
+            await wait_until(lambda: throttle_us(d) > neutral + 50)
+            bystander.send(mqtt_publish(prefix + "stop", b"1", qos=1, packet_id=1))
+            await wait_until(lambda: abs(throttle_us(d) - neutral) < TICK, timeout=3)
         finally:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
+            pub.close()
+            bystander.close()
 
 
 # ---- who may drive ----
