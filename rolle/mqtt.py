@@ -495,7 +495,12 @@ class Bridge:
         # Say each new reason once; a broker that stays away is not news every 10 s.
         level = logging.WARNING if text != self._last_failure else logging.DEBUG
         self._last_failure = text
-        log.log(level, "cannot reach MQTT broker %s (%s); retrying in %g s", self.url, text, delay)
+        if isinstance(exc, ListenerRefused):
+            log.log(level, "MQTT refused: %s; checking again every %g s", text, delay)
+        else:
+            log.log(
+                level, "cannot reach MQTT broker %s (%s); retrying in %g s", self.url, text, delay
+            )
 
     async def _serve(self, client: aiomqtt.Client, stops: aiomqtt.Client) -> None:
         """The connected link: returns never; raises MqttError when the link drops."""

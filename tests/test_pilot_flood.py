@@ -3,8 +3,8 @@
 The session's reader thread parses the lines and keeps, for the loop, the newest of
 the readings that change nothing but the sticks, and every reading that changes a
 button, a fault, a press count, or the throttle's centre. The floods below are
-written in one go while the test holds the loop, so the thread has read them all
-before the loop takes any: the outcome does not depend on timing.
+written in one go while the test holds the loop until the thread has read them all,
+so the loop takes none before: the outcome does not depend on timing.
 """
 
 from __future__ import annotations
@@ -63,6 +63,20 @@ def flood(pilot: FakePilot, n: int, steering=None, throttle=0.3, buttons=0) -> b
     return b"".join(out)
 
 
+def hold_until_read(session, start: int, n: int, timeout: float = 30.0) -> None:
+    """Holds the loop (the test runs on it) until the reader thread has put `n` readings
+    into the inbox since it had put `start` (see `put_so_far`)."""
+    deadline = time.monotonic() + timeout
+    while put_so_far(session) - start < n:
+        assert time.monotonic() < deadline, "the reader thread did not read the flood"
+        time.sleep(0.01)
+
+
+def put_so_far(session) -> int:
+    inbox = session._inbox
+    return inbox.collapsed + len(inbox._items)  # the loop takes none while it is held
+
+
 def r(steering=0.0, throttle=0.0, buttons=0, taps=0) -> Reading:
     return Reading(0, steering, throttle, buttons, 0, taps, 0, 0)
 
@@ -105,14 +119,15 @@ def test_a_full_inbox_holds_the_reader_until_the_loop_takes():
 
 async def test_a_flood_of_readings_reaches_the_car_as_its_newest_reading():
     car, plug, pilot = FakeCar(), FloodPlug(), FakePilot()
-    async with session_running(car, plug, silence_s=5.0):  # the test holds the loop
+    async with session_running(car, plug, silence_s=30.0) as (session, _):
         port = await plug.port()
         await pilot.send(port, 3)  # centred: armed
         await pilot.send(port, 2, throttle=0.3)
         await until(lambda: car.drives()[-1:] == [(0.0, 0.3)])
         before = len(car.drives())
+        start = put_so_far(session)
         port.pilot_writes(flood(pilot, 5000, steering=None, throttle=0.3))
-        time.sleep(0.5)  # the loop is held; the reader thread reads it all
+        hold_until_read(session, start, 5000)
         await pilot.send(port, 2, steering=0.5, throttle=0.3)
         await until(lambda: car.drives()[-1:] == [(0.5, 0.3)])
     drives = car.drives()[before:]
@@ -122,11 +137,12 @@ async def test_a_flood_of_readings_reaches_the_car_as_its_newest_reading():
 
 async def test_a_stop_press_and_an_arming_centre_inside_a_flood_are_never_dropped():
     car, plug, pilot = FakeCar(), FloodPlug(), FakePilot()
-    async with session_running(car, plug, silence_s=5.0):  # the test holds the loop
+    async with session_running(car, plug, silence_s=30.0) as (session, _):
         port = await plug.port()
         await pilot.send(port, 3, throttle=0.5)  # held at connect: not armed, throttle 0
         await until(lambda: len(car.drives()) == 3)
         assert car.drives()[-1] == (0.0, 0.0)
+        start = put_so_far(session)
         port.pilot_writes(
             flood(pilot, 2000, throttle=0.5)
             + flood(pilot, 1, steering=0.0, throttle=0.0)  # centred: the link arms
@@ -134,7 +150,7 @@ async def test_a_stop_press_and_an_arming_centre_inside_a_flood_are_never_droppe
             + flood(pilot, 3, steering=0.0, throttle=0.5, buttons=BUTTON_STOP)
             + flood(pilot, 2000, throttle=0.5)  # disarmed by the stop: throttle 0
         )
-        time.sleep(0.5)
+        hold_until_read(session, start, 6003)
         await until(lambda: car.drives()[-1:] == [(0.99, 0.0)])
     assert len(car.named("stop")) == 1
     throttles = [t for _, t in car.drives()[3:]]
