@@ -7,7 +7,9 @@ forwards it. The bridge (rolle/mqtt.py) puts these between the broker and the ca
   in blocks, before the MQTT client sees a byte: a packet longer than `max_bytes` is
   skipped as it arrives, never held whole (a 200 MB publish costs a 64 KB buffer), and
   a packet `admit` refuses (a drive over the rate, a drive from before a stop) is
-  dropped at the cost of its header. Only whole packets that pass reach the client.
+  dropped at the cost of its header. Only whole packets that pass reach the client,
+  and at most TURN_BYTES are read in one go: a flood is taken a block per turn of the
+  event loop, never in one endless callback.
 - `Bucket`: the rate limit, a token bucket on an injected clock.
 - `CommandQueue` holds what the client has decoded for the bridge: a bounded queue where
   the oldest drive goes first when it is full, and a stop can purge the drives that
@@ -33,6 +35,10 @@ from pathlib import Path
 
 READ_BYTES = 4096  # one read from the socket: at most about 130 small packets at once
 SKIP_BYTES = 65536  # reads while skipping an oversize packet: discarded as they come
+# Bytes read in one go before the guard says "nothing more now" and lets the event loop
+# run: the socket is still readable, so the rest comes on the loop's next turn. A flood
+# cannot hold the loop (and the stop connection behind it) in one callback.
+TURN_BYTES = 8192
 PUBLISH = 3  # the packet type in a fixed header's high nibble
 PROBE_TIMEOUT_S = 0.5
 
@@ -95,6 +101,7 @@ class PacketGuard:
         self._skip = 0  # bytes of an oversize packet still to come
         self.taken = 0  # stream offset of _buf's first byte
         self.received = 0  # bytes read from the socket
+        self._turn = 0  # bytes read since the guard last said "nothing more now"
 
     def __getattr__(self, name: str):
         return getattr(self._sock, name)
@@ -134,11 +141,31 @@ class PacketGuard:
                 if self._admit(packet, start):
                     return packet
                 continue
-            data = self._sock.recv(SKIP_BYTES if self._skip else READ_BYTES)
+            if self._turn >= TURN_BYTES:
+                self._turn = 0
+                if self._tls_pending():  # decrypted already: no socket event would bring it
+                    continue
+                raise BlockingIOError  # the client tries again on the loop's next turn
+            want = SKIP_BYTES if self._skip else READ_BYTES
+            try:
+                data = self._sock.recv(want)
+            except BaseException:  # nothing there now (or TLS wants more): a fresh turn next
+                self._turn = 0
+                raise
             if not data:
                 return b""
             self.received += len(data)
             self._buf += data
+            self._turn = 0 if len(data) < want else self._turn + len(data)
+
+    def _tls_pending(self) -> bool:
+        """Takes what TLS has decrypted but not handed over into the buffer; True if any."""
+        n = self._sock.pending() if hasattr(self._sock, "pending") else 0
+        if n:
+            data = self._sock.recv(n)
+            self.received += len(data)
+            self._buf += data
+        return bool(n)
 
     def _head(self) -> tuple[int, int] | None:
         """(header bytes, packet bytes) of the packet at the buffer's start, once known."""

@@ -30,7 +30,15 @@ from rolle.car import Refused
 from rolle.config import ConfigError, MqttConfig
 from rolle.hw.fakebus import channel_writes
 from rolle.mqtt import Bridge, number
-from rolle.mqttguard import Bucket, CommandQueue, PacketGuard, local_addresses, publish_topic
+from rolle.mqttguard import (
+    READ_BYTES,
+    TURN_BYTES,
+    Bucket,
+    CommandQueue,
+    PacketGuard,
+    local_addresses,
+    publish_topic,
+)
 
 P = "RollE_MKII/"
 
@@ -112,6 +120,15 @@ class _Guarded:
             shift += 7
         return bytes(head) + (self.guard.recv(length) if length else b"")
 
+    def read_eventually(self, turns: int = 100) -> bytes:
+        """As the client does: a "nothing more now" ends a turn of the loop; try the next."""
+        for _ in range(turns):
+            try:
+                return self.read_packet()
+            except BlockingIOError:
+                continue
+        raise AssertionError(f"no packet in {turns} turns")
+
     def close(self) -> None:
         self.broker.close()
         self.guard.close()
@@ -128,7 +145,7 @@ def test_the_guard_hands_over_whole_packets_and_skips_oversize_ones_unread():
             g.read_packet()
         assert g.guard.pending() == 0  # not a whole packet: the client must not spin
         g.broker.sendall(big[1000:] + small[1])
-        assert g.read_packet() == small[1]
+        assert g.read_eventually() == small[1]  # the skip takes a few turns of the loop
         assert g.counts["oversize"] == 1
         g.broker.sendall(small[2][:3])  # a packet that arrives in two pieces
         with pytest.raises(BlockingIOError):
@@ -137,6 +154,34 @@ def test_the_guard_hands_over_whole_packets_and_skips_oversize_ones_unread():
         assert g.read_packet() == small[2]
         g.broker.close()
         assert g.read_packet() == b""  # the end of the stream
+    finally:
+        g.close()
+
+
+def test_a_flood_is_read_a_block_per_turn_of_the_loop_not_in_one_callback():
+    # Most of the flood is dropped (as over the rate): dropping must not read on for ever.
+    g = _Guarded(admit=lambda packet, start: packet.endswith(b"0"))
+    try:
+        packets = [mqtt_publish("t", b"%d" % (i % 10)) for i in range(3000)]
+        g.broker.sendall(b"".join(packets))
+        time.sleep(0.05)
+
+        def one_turn() -> list[bytes]:  # aiomqtt's socket callback: reads on while pending()
+            got = []
+            while True:
+                try:
+                    got.append(g.read_packet())
+                except BlockingIOError:
+                    return got
+                if not g.guard.pending():
+                    return got
+
+        read = []
+        for _ in range(200):
+            before = g.guard.received
+            read.append((one_turn(), g.guard.received - before))
+        assert [p for got, _ in read for p in got] == packets[::10]  # in order, all of them
+        assert max(n for _, n in read) <= TURN_BYTES + READ_BYTES  # a block a turn at most
     finally:
         g.close()
 
