@@ -61,6 +61,13 @@ def add_arguments(ap) -> None:
                     help="serial_flood: readings a second (default 28000)")  # fmt: skip
 
 
+def _cpu_s() -> float:
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def _memory() -> dict:
     text = Path("/proc/self/status").read_text()
     return {k: int(re.search(rf"{k}:\s+(\d+)", text).group(1)) // 1024 for k in ("VmRSS", "VmHWM")}
@@ -172,6 +179,7 @@ def mqtt_flood(args) -> dict:
             )
             time.sleep(1.0)  # the flood well under way
             monitor = asyncio.run_coroutine_threadsafe(_loop_lag(lags), loop)
+            cpu0, wall0 = _cpu_s(), time.perf_counter()
             for i in range(args.stops):
                 pilot.say("drive")
                 if writes.wait(lambda t: t > writes.neutral + 20, time.perf_counter() - 1) is None:
@@ -186,6 +194,7 @@ def mqtt_flood(args) -> dict:
                 else:
                     lat.append((done - sent) * 1000.0)
                 time.sleep(0.2)
+            cpu = (_cpu_s() - cpu0) / (time.perf_counter() - wall0)
             flooded = flood.result(timeout=seconds + 30)
             link = dict(daemon.car.links.get("mqtt") or {})
         finally:
@@ -204,6 +213,7 @@ def mqtt_flood(args) -> dict:
         "stop_max_ms": round(max(lat), 2) if lat else None,
         "stops": len(lat),
         "missed": missed,
+        "daemon_cpu": round(cpu, 2),  # CPU seconds a second, the bench process (daemon) alone
         "loop_lag_p99_ms": round(percentile(lags, 99), 2) if lags else None,
         "loop_lag_max_ms": round(max(lags), 2) if lags else None,
         "dropped": link.get("dropped"),

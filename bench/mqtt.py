@@ -94,7 +94,7 @@ async def measure_mqtt(daemon, port: int, messages: int) -> list[float]:
             written = await asyncio.wait_for(fut, 2.0)
             lat.append((written - sent) * 1000.0)
             waiter.clear()
-            await asyncio.sleep(0.004)
+            await asyncio.sleep(0.008)  # ~100 a second: under the bridge's drive rate limit
     return lat
 
 
@@ -112,7 +112,7 @@ async def measure_hop(port: int, messages: int) -> list[float]:
             await pub.publish(PREFIX + "hop", str(i))
             await asyncio.wait_for(incoming.__anext__(), 2.0)
             lat.append((time.perf_counter() - sent) * 1000.0)
-            await asyncio.sleep(0.004)
+            await asyncio.sleep(0.008)
     return lat
 
 

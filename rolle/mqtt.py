@@ -68,12 +68,15 @@ MAX_PAYLOAD_BYTES = 64  # a command is a short text; anything longer is refused 
 MAX_PACKET_BYTES = 1024
 OUTBOX = 256  # errors and notices waiting for the broker; the oldest go first
 QUEUE = 64  # decoded messages waiting for the car; when full, the oldest drive goes
-# Rate limits, as token buckets (a second's worth may come at once): the drive stream
-# (a servo takes ~50 pulses a second; the page sends 20), the other commands, and stops
-# (every stop that passes stops the car, so one dropped in a flood of stops loses nothing).
-DRIVE_RATE_HZ, DRIVE_BURST = 500.0, 100.0
+# Rate limits, as token buckets: the drive stream (a servo takes ~50 pulses a second, the
+# page sends 20 drives, an autopilot on 60 fps camera frames 120 messages), the other
+# commands, stops (every stop that passes stops the car, so one dropped in a flood of
+# stops loses nothing) and the answers on <prefix>error (one per refused message of a
+# flood would be a flood back). Each decoded drive costs the daemon about 0.5 ms here.
+DRIVE_RATE_HZ, DRIVE_BURST = 150.0, 50.0
 COMMAND_RATE_HZ, COMMAND_BURST = 20.0, 20.0
 STOP_RATE_HZ, STOP_BURST = 50.0, 20.0
+ANSWER_RATE_HZ, ANSWER_BURST = 10.0, 10.0
 DROPS_LOG_S = 10.0  # drops are logged as counts, at most this often
 
 # Commands and the QoS we accept them with: the drive stream at most once (a stale
@@ -111,6 +114,7 @@ DROP_WORDS = {
     "full": "from a full queue",
     "stopped": "overtaken by a stop",
     "oversize": "oversize packets, unread",
+    "unanswered": "refusals unanswered (over the answers' rate limit)",
 }
 
 
@@ -221,8 +225,9 @@ class Bridge:
         self.max_packet = MAX_PACKET_BYTES + len(self.prefix.encode())
         self.protocol = aiomqtt.ProtocolVersion.V5  # 3.1.1 if the broker knows no better
         # Messages dropped, by reason: over the rate limit, the queue full, overtaken by a
-        # stop, and packets over the size cap (skipped unread). Shown in the link state.
-        self.dropped = {"rate": 0, "full": 0, "stopped": 0, "oversize": 0}
+        # stop, packets over the size cap (skipped unread), and refusals not answered on
+        # <prefix>error (over the answers' limit). Shown in the link state.
+        self.dropped = {"rate": 0, "full": 0, "stopped": 0, "oversize": 0, "unanswered": 0}
         self._logged_drops = dict(self.dropped)
         self.queue: CommandQueue | None = None  # the main connection's, while it is up
         self.guard: PacketGuard | None = None  # the main connection's socket, likewise
@@ -238,6 +243,7 @@ class Bridge:
             "command": commands,
             "stop": Bucket(STOP_RATE_HZ, STOP_BURST),
         }
+        self._answers = Bucket(ANSWER_RATE_HZ, ANSWER_BURST)
 
     def topic(self, name: str) -> str:
         return self.prefix + name
@@ -325,6 +331,9 @@ class Bridge:
     # -- out --
 
     def _error(self, code: str, text: str, topic: str) -> None:
+        if not self._answers.take():
+            self.dropped["unanswered"] += 1
+            return
         self._send("error", {"code": code, "error": text, "topic": topic})
 
     def _notice(self, msg: dict) -> None:

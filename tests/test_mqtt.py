@@ -387,7 +387,7 @@ async def test_telemetry_at_its_rate_and_a_retained_status(start_daemon, broker)
             assert msg["mqtt"] == {
                 "state": "connected",
                 "broker": broker.url,
-                "dropped": {"rate": 0, "full": 0, "stopped": 0, "oversize": 0},
+                "dropped": {"rate": 0, "full": 0, "stopped": 0, "oversize": 0, "unanswered": 0},
             }
             t0 = me.mark()
             await asyncio.sleep(2.0)

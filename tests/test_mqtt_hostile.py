@@ -314,6 +314,22 @@ async def test_drives_over_the_rate_limit_are_dropped_unread_and_counted(start_d
 
 
 @needs_mosquitto
+async def test_a_flood_of_bad_messages_gets_a_few_answers_not_a_flood_back(start_daemon, broker):
+    async with start_daemon(mqtt=mqtt_section(broker), **LIGHT) as d:
+        await bridge_up(d)
+        async with listening(broker, P + "error") as me:
+            pub = RawMqtt("127.0.0.1", broker.port, "flood")
+            try:
+                pub.send(b"".join(mqtt_publish(P + "steering", b"abc") for _ in range(100)))
+                dropped = d.car.links["mqtt"]["dropped"]
+                await wait_until(lambda: dropped["unanswered"] + dropped["rate"] >= 85, timeout=10)
+                await asyncio.sleep(0.3)
+            finally:
+                pub.close()
+            assert 5 <= len(me.on(P + "error")) <= 20
+
+
+@needs_mosquitto
 async def test_an_oversize_publish_never_reaches_the_daemon_and_the_link_lives(
     start_daemon, broker
 ):
