@@ -7,7 +7,7 @@ then one with its counts when it ends (or when told to stop with SIGTERM):
     python bench/floods.py mqtt PORT TOPIC RATE SECONDS   # raw publishes, paced
     python bench/floods.py big PORT TOPIC MEGABYTES       # one PUBLISH, streamed
     python bench/floods.py pty FD RATE SECONDS            # Pilot readings into a pty
-    python bench/floods.py pilot URL                      # a websocket pilot, on stdin lines
+    python bench/floods.py pilot URL                      # a websocket pilot that holds control
     python bench/floods.py rtt URL COUNT HZ               # a viewer's round trips
 """
 
@@ -114,18 +114,29 @@ async def _drain(ws) -> None:
 
 
 async def pilot(url: str) -> None:
-    """A websocket pilot: on each line from stdin, throttle 0 (the latch lets go), then 0.5."""
+    """A websocket pilot that holds control: it repeats its drive at 20 Hz, as the page does;
+    on each line from stdin it sends throttle 0 (the stop's latch lets go), then 0.5."""
     import aiohttp
 
     loop = asyncio.get_running_loop()
+    drive = {"type": "drive", "steering": 0.0, "throttle": 0.0}
     async with aiohttp.ClientSession() as s:
         ws = await s.ws_connect(f"{url}/ws", headers=BEARER)
         drain = asyncio.create_task(_drain(ws))
+
+        async def repeat() -> None:
+            while True:
+                await ws.send_json(drive)
+                await asyncio.sleep(0.05)
+
+        repeating = asyncio.create_task(repeat())
         _say(ready=True)
         while await loop.run_in_executor(None, sys.stdin.readline):
-            await ws.send_json({"type": "drive", "steering": 0.0, "throttle": 0.0})
-            await ws.send_json({"type": "drive", "steering": 0.0, "throttle": 0.5})
+            await ws.send_json({**drive, "throttle": 0.0})
+            drive["throttle"] = 0.5
+            await ws.send_json(drive)
             _say(sent=True)
+        repeating.cancel()
         drain.cancel()
         await ws.close()
 

@@ -50,7 +50,6 @@ from rolle.mqttguard import (
     CommandQueue,
     PacketGuard,
     listening_beyond_loopback,
-    publish_topic,
 )
 
 log = logging.getLogger("rolle.mqtt")
@@ -300,13 +299,12 @@ class Bridge:
     def _kind(self, message: aiomqtt.Message) -> str | None:
         return self.kinds.get(message.topic.value)
 
-    def _admit(self, link: str, packet: bytes, start: int) -> bool:
+    def _admit(self, link: str, first: int, topic: bytes | None, start: int) -> bool:
         """The guard's question for each whole packet from the broker: pass it on?
 
         A QoS 1 publish always passes: the client must acknowledge it, or the broker,
         with enough unacknowledged, sends no more (stops included). `_decoded` limits those."""
-        topic = publish_topic(packet)
-        if topic is None or packet[0] & 0x06:
+        if topic is None or first & 0x06:
             return True  # the protocol's own packets (acks, pings), and QoS 1 publishes
         kind = self._raw_kinds.get(topic)
         if kind is None:

@@ -63,32 +63,20 @@ class Bucket:
         return True
 
 
-def publish_topic(packet: bytes) -> bytes | None:
-    """The topic of a whole PUBLISH packet (fixed header included), else None."""
-    if packet[0] >> 4 != PUBLISH:
-        return None
-    i = 1
-    while packet[i] & 0x80:  # the remaining length's bytes; PacketGuard checked there are <= 4
-        i += 1
-    start = i + 3
-    if len(packet) < start:
-        return None
-    return packet[start : start + (packet[i + 1] << 8 | packet[i + 2])]
-
-
 class PacketGuard:
     """A broker connection's socket as the MQTT client reads it: whole packets that pass.
 
-    `admit(packet, start)` sees each whole packet that fits (its first byte is its type)
-    and its offset in the stream; False drops it. The client's other calls on the socket
-    (send, fileno, close, ...) pass straight through.
+    `admit(first, topic, start)` sees each whole packet that fits: its first byte (the
+    type and flags), its topic if it is a PUBLISH (else None), and its offset in the
+    stream; False drops it. The client's other calls on the socket (send, fileno,
+    close, ...) pass straight through.
     """
 
     def __init__(
         self,
         sock,
         max_bytes: int,
-        admit: Callable[[bytes, int], bool],
+        admit: Callable[[int, bytes | None, int], bool],
         counts: dict[str, int],
     ) -> None:
         self._sock = sock
@@ -96,10 +84,11 @@ class PacketGuard:
         self._admit = admit
         self._counts = counts  # counts["oversize"]: packets skipped unread
         self._buf = bytearray()
+        self._at = 0  # where the part of _buf not yet cut into packets starts
         self._out = b""  # the packet being handed to the client, from _out_at on
         self._out_at = 0
         self._skip = 0  # bytes of an oversize packet still to come
-        self.taken = 0  # stream offset of _buf's first byte
+        self.taken = 0  # stream offset of _buf[_at]
         self.received = 0  # bytes read from the socket
         self._turn = 0  # bytes read since the guard last said "nothing more now"
 
@@ -117,7 +106,8 @@ class PacketGuard:
         """Bytes the client can read now without waiting for the socket (the MQTT client asks
         this of a TLS socket): a whole packet in the buffer, or TLS's own decrypted bytes."""
         inner = self._sock.pending() if hasattr(self._sock, "pending") else 0
-        return inner + (len(self._buf) if self._buf and self._whole() else 0)
+        unread = len(self._buf) - self._at
+        return inner + (unread if unread and self._whole() else 0)
 
     def horizon(self) -> int:
         """The stream offset just past every byte this machine has received so far: read
@@ -135,11 +125,15 @@ class PacketGuard:
         """The next packet that passes; b"" at the end of the stream. Raises BlockingIOError
         (or TLS's want-read) when no whole packet has arrived yet: the client tries later."""
         while True:
-            start = self.taken
-            packet = self._cut()
-            if packet is not None:
-                if self._admit(packet, start):
-                    return packet
+            cut = self._cut()
+            if cut is not None:
+                buf, (i, head, total) = self._buf, cut
+                first, topic = buf[i], None
+                if first >> 4 == PUBLISH and total >= head + 2:
+                    n = buf[i + head] << 8 | buf[i + head + 1]
+                    topic = bytes(buf[i + head + 2 : i + head + 2 + n])
+                if self._admit(first, topic, self.taken - total):
+                    return bytes(buf[i : i + total])
                 continue
             if self._turn >= TURN_BYTES:
                 self._turn = 0
@@ -154,30 +148,40 @@ class PacketGuard:
                 raise
             if not data:
                 return b""
-            self.received += len(data)
-            self._buf += data
+            self._take(data)
             self._turn = 0 if len(data) < want else self._turn + len(data)
+
+    def _take(self, data: bytes) -> None:
+        if self._at:
+            del self._buf[: self._at]
+            self._at = 0
+        self.received += len(data)
+        self._buf += data
 
     def _tls_pending(self) -> bool:
         """Takes what TLS has decrypted but not handed over into the buffer; True if any."""
         n = self._sock.pending() if hasattr(self._sock, "pending") else 0
         if n:
-            data = self._sock.recv(n)
-            self.received += len(data)
-            self._buf += data
+            self._take(self._sock.recv(n))
         return bool(n)
 
     def _head(self) -> tuple[int, int] | None:
-        """(header bytes, packet bytes) of the packet at the buffer's start, once known."""
-        buf = self._buf
+        """(header bytes, packet bytes) of the next packet in the buffer, once known."""
+        buf, at = self._buf, self._at
+        have = len(buf) - at
+        if have < 2:
+            return None
+        byte = buf[at + 1]
+        if byte < 0x80:  # a packet under 128 bytes: nearly all of them
+            return 2, 2 + byte
         length, shift = 0, 0
-        for i in range(1, min(len(buf), 5)):
-            byte = buf[i]
+        for i in range(1, min(have, 5)):
+            byte = buf[at + i]
             length |= (byte & 0x7F) << shift
             if not byte & 0x80:
                 return i + 1, i + 1 + length
             shift += 7
-        if len(buf) >= 5:
+        if have >= 5:
             raise ConnectionResetError("malformed MQTT packet length from the broker")
         return None
 
@@ -185,31 +189,37 @@ class PacketGuard:
         if self._skip:
             return True
         head = self._head()
-        return head is not None and (head[1] > self.max_bytes or len(self._buf) >= head[1])
+        return head is not None and (
+            head[1] > self.max_bytes or len(self._buf) - self._at >= head[1]
+        )
 
-    def _cut(self) -> bytes | None:
-        buf = self._buf
-        if self._skip:
-            n = min(self._skip, len(buf))
-            del buf[:n]
-            self.taken += n
-            self._skip -= n
+    def _cut(self) -> tuple[int, int, int] | None:
+        """The next whole packet that fits, as (where it starts in _buf, header bytes,
+        packet bytes), moved past; None until one has arrived. Oversize ones go unseen."""
+        while True:
+            have = len(self._buf) - self._at
             if self._skip:
+                n = min(self._skip, have)
+                self._at += n
+                self.taken += n
+                self._skip -= n
+                if self._skip:
+                    return None
+                continue
+            head = self._head()
+            if head is None:
                 return None
-        head = self._head()
-        if head is None:
-            return None
-        total = head[1]
-        if total > self.max_bytes:
-            self._counts["oversize"] += 1
-            self._skip = total
-            return self._cut()
-        if len(buf) < total:
-            return None
-        packet = bytes(buf[:total])
-        del buf[:total]
-        self.taken += total
-        return packet
+            total = head[1]
+            if total > self.max_bytes:
+                self._counts["oversize"] += 1
+                self._skip = total
+                continue
+            if have < total:
+                return None
+            start = self._at
+            self._at += total
+            self.taken += total
+            return start, head[0], total
 
 
 class CommandQueue(asyncio.Queue):

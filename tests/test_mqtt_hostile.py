@@ -37,7 +37,6 @@ from rolle.mqttguard import (
     CommandQueue,
     PacketGuard,
     local_addresses,
-    publish_topic,
 )
 
 P = "RollE_MKII/"
@@ -66,12 +65,6 @@ def test_a_bucket_passes_its_burst_then_its_rate():
     assert [bucket.take() for _ in range(4)] == [True, True, True, False]
 
 
-def test_publish_topic_reads_the_topic_of_a_whole_publish_only():
-    assert publish_topic(mqtt_publish("a/b", b"0.5")) == b"a/b"
-    assert publish_topic(mqtt_publish("a/b", b"x" * 300, qos=1)) == b"a/b"  # two length bytes
-    assert publish_topic(b"\x40\x02\x00\x01") is None  # a PUBACK
-
-
 class _Car:
     def connect(self, kind, name):
         return None
@@ -90,15 +83,15 @@ def test_a_qos_1_publish_over_the_rate_is_acknowledged_then_dropped():
 
     kept = [bridge._decoded(Message) for _ in range(100)]
     assert kept.count(True) <= 25 and bridge.dropped["rate"] >= 75  # the bucket is empty now
-    assert bridge._admit("stop", stop_qos1, 0)  # passes on to be acknowledged...
+    assert bridge._admit("stop", stop_qos1[0], (P + "stop").encode(), 0)  # on, to be acked...
     assert not bridge._decoded(Message)  # ... and is dropped once it has been
-    assert not bridge._admit("stop", stop_qos0, 0)  # QoS 0: dropped unread
+    assert not bridge._admit("stop", stop_qos0[0], (P + "stop").encode(), 0)  # QoS 0: unread
 
 
 class _Guarded:
     """A PacketGuard on one end of a socket pair, the broker's side on the other."""
 
-    def __init__(self, max_bytes: int = 100, admit=lambda packet, start: True) -> None:
+    def __init__(self, max_bytes: int = 100, admit=lambda first, topic, start: True) -> None:
         self.broker, mine = socket.socketpair()
         mine.setblocking(False)
         self.counts = {"oversize": 0}
@@ -160,9 +153,9 @@ def test_the_guard_hands_over_whole_packets_and_skips_oversize_ones_unread():
 
 def test_a_flood_is_read_a_block_per_turn_of_the_loop_not_in_one_callback():
     # Most of the flood is dropped (as over the rate): dropping must not read on for ever.
-    g = _Guarded(admit=lambda packet, start: packet.endswith(b"0"))
+    g = _Guarded(admit=lambda first, topic, start: topic == b"t/0")
     try:
-        packets = [mqtt_publish("t", b"%d" % (i % 10)) for i in range(3000)]
+        packets = [mqtt_publish(f"t/{i % 10}", b"1") for i in range(3000)]
         g.broker.sendall(b"".join(packets))
         time.sleep(0.05)
 
@@ -186,29 +179,35 @@ def test_a_flood_is_read_a_block_per_turn_of_the_loop_not_in_one_callback():
         g.close()
 
 
-def test_the_guard_drops_what_admit_refuses_and_says_where_each_packet_starts():
+def test_the_guard_asks_admit_about_each_packet_and_drops_what_it_refuses():
     seen = []
 
-    def admit(packet, start):
-        seen.append(start)
-        return b"keep" in packet
+    def admit(first, topic, start):
+        seen.append((first, topic, start))
+        return topic in (b"t/keep", None)  # None: not a PUBLISH
 
-    g = _Guarded(admit=admit)
+    g = _Guarded(max_bytes=1000, admit=admit)
     try:
         packets = [
-            mqtt_publish("t", b"drop"),
-            mqtt_publish("t", b"keep"),
-            mqtt_publish("t", b"drop"),
+            mqtt_publish("t/drop", b"1"),
+            mqtt_publish("t/keep", b"x" * 300, qos=1),  # two length bytes, a packet id
+            mqtt_publish("t/drop", b"1"),
         ]
         g.broker.sendall(b"".join(packets))
         assert g.read_packet() == packets[1]
         assert g.guard.pending() > 0  # the third one is whole: the client reads on
         with pytest.raises(BlockingIOError):
             g.read_packet()  # ... and it is dropped
-        assert seen == [0, len(packets[0]), len(packets[0]) + len(packets[1])]
+        starts = [0, len(packets[0]), len(packets[0]) + len(packets[1])]
+        assert seen == [
+            (p[0], t, at)
+            for p, t, at in zip(packets, [b"t/drop", b"t/keep", b"t/drop"], starts, strict=True)
+        ]
+        g.broker.sendall(b"\xd0\x00")  # a PINGRESP: no topic
+        assert g.read_packet() == b"\xd0\x00" and seen[-1] == (0xD0, None, sum(map(len, packets)))
         g.broker.sendall(b"\x30\x05")
         time.sleep(0.05)
-        assert g.guard.horizon() == sum(map(len, packets)) + 2  # what this machine holds
+        assert g.guard.horizon() == sum(map(len, packets)) + 4  # what this machine holds
     finally:
         g.close()
 
