@@ -4,7 +4,7 @@ They import almost nothing (no numpy, no OpenCV, no daemon), so they start at on
 on a loaded machine. Each prints one JSON line when it is under way ({"ready": ...}),
 then one with its counts when it ends (or when told to stop with SIGTERM):
 
-    python bench/floods.py mqtt PORT TOPIC RATE SECONDS   # raw publishes, paced
+    python bench/floods.py mqtt PORT TOPIC RATE SECONDS [drive|unlatch]  # raw, paced
     python bench/floods.py big PORT TOPIC MEGABYTES       # one PUBLISH, streamed
     python bench/floods.py pty FD RATE SECONDS            # Pilot readings into a pty
     python bench/floods.py pilot URL                      # a websocket pilot that holds control
@@ -41,10 +41,13 @@ def _until_term() -> None:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
 
 
-def mqtt(port: int, topic: str, rate: float, seconds: float) -> None:
-    """Publishes on `topic` at `rate` a second for `seconds`, as one raw client."""
+def mqtt(port: int, topic: str, rate: float, seconds: float, values: str = "drive") -> None:
+    """Publishes on `topic` at `rate` a second for `seconds`, as one raw client: 0.5 and 0.6
+    in turn ("drive"), or with a 0 first in each ten ("unlatch": a stop's latch lets go)."""
     pub = RawMqtt("127.0.0.1", port, f"flood-{os.getpid()}")
     cycle = [mqtt_publish(topic, b"0.%d" % (5 + i % 2)) for i in range(10)]
+    if values == "unlatch":
+        cycle[0] = mqtt_publish(topic, b"0")
     block = b"".join(cycle)
     sent, started = 0, time.perf_counter()
     _until_term()
@@ -170,7 +173,7 @@ async def rtt(url: str, count: int, hz: float) -> None:
 def main(argv: list[str]) -> None:
     kind, *rest = argv
     if kind == "mqtt":
-        mqtt(int(rest[0]), rest[1], float(rest[2]), float(rest[3]))
+        mqtt(int(rest[0]), rest[1], float(rest[2]), float(rest[3]), *rest[4:5])
     elif kind == "big":
         big(int(rest[0]), rest[1], int(rest[2]))
     elif kind == "pty":

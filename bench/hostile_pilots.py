@@ -6,9 +6,11 @@ bench share one clock); attackers and probes are small processes of their own
 
 - mqtt_flood: a raw publisher floods `<prefix>throttle` at --mqtt-rate messages a second
   (10,000) through Mosquitto on loopback, while a websocket pilot drives the car. A
-  bystander publishes `<prefix>stop` (QoS 1); measured: stop published -> the neutral
-  throttle write on the fake bus, median and max over --stops, the daemon's loop lag,
-  and the bridge's drop counts.
+  bystander publishes `<prefix>stop` (QoS 1); measured: stop published -> the stop
+  carried out (its neutral write and its `stop_pressed` notice, on the daemon's thread),
+  median and max over --stops, the daemon's CPU and loop lag, and the bridge's drops.
+- mqtt_flood_pilot: the same, but the flood is the MQTT pilot and drives the car itself
+  (a 0 in each ten values lets the stop's latch go, so it drives again between stops).
 - mqtt_oversize: one 200 MB publish on `<prefix>throttle`, to a bridge speaking MQTT 5
   (the broker is told the size cap and drops it) and to one speaking 3.1.1 (the guard
   skips it as it comes); measured: the bench process's VmRSS and VmHWM before and after
@@ -159,14 +161,31 @@ class _Writes:
 
 
 def mqtt_flood(args) -> dict:
+    """The page drives; the flood is refused (another pilot holds control)."""
+    return _flood_and_stop(args, flood_drives=False)
+
+
+def mqtt_flood_pilot(args) -> dict:
+    """The flood is the MQTT pilot and drives the car (a 0 in each ten lets the latch go)."""
+    return _flood_and_stop(args, flood_drives=True)
+
+
+def _flood_and_stop(args, flood_drives: bool) -> dict:
     from mqtt import start_broker  # bench/mqtt.py
 
     with tempfile.TemporaryDirectory() as tmp:
         broker, port = start_broker(Path(tmp))
         daemon, loop, thread = _daemon(tmp, mqtt={"broker": f"mqtt://127.0.0.1:{port}"})
         writes = _Writes(daemon)
+        stopped: list[float] = []  # when each stop was carried out, on the daemon's thread
+
+        def on_notice(msg: dict) -> None:
+            if msg.get("type") == "failsafe" and msg.get("code") == "stop_pressed":
+                stopped.append(time.perf_counter())
+
+        loop.call_soon_threadsafe(daemon.car.subscribe, on_notice)
         url = f"http://127.0.0.1:{daemon.port}"
-        pilot = _Child("pilot", url, stdin=True)
+        pilot = None if flood_drives else _Child("pilot", url, stdin=True)
         flood = None
         stopper = RawMqtt("127.0.0.1", port, "bystander")
         lat, missed, lags = [], 0, []
@@ -174,25 +193,30 @@ def mqtt_flood(args) -> dict:
         try:
             time.sleep(2.0)  # the bridge connects, the pilot takes the wheel
             seconds = 3.0 + args.stops * 0.6
+            values = "unlatch" if flood_drives else "drive"
             flood = _Child(
-                "mqtt", str(port), PREFIX + "throttle", str(args.mqtt_rate), str(seconds)
+                "mqtt", str(port), PREFIX + "throttle", str(args.mqtt_rate), str(seconds), values
             )
             time.sleep(1.0)  # the flood well under way
             monitor = asyncio.run_coroutine_threadsafe(_loop_lag(lags), loop)
             cpu0, wall0 = _cpu_s(), time.perf_counter()
             for i in range(args.stops):
-                pilot.say("drive")
+                if pilot is not None:
+                    pilot.say("drive")
                 if writes.wait(lambda t: t > writes.neutral + 20, time.perf_counter() - 1) is None:
                     missed += 1
                     continue
                 time.sleep(0.1 + (i % 5) * 0.02)
+                seen = len(stopped)
                 sent = time.perf_counter()
                 stopper.send(mqtt_publish(PREFIX + "stop", b"1", qos=1, packet_id=i + 1))
-                done = writes.wait(lambda t: t == writes.neutral, sent)
-                if done is None:
+                deadline = sent + 10.0
+                while len(stopped) == seen and time.perf_counter() < deadline:
+                    time.sleep(0.0005)
+                if len(stopped) == seen:
                     missed += 1
                 else:
-                    lat.append((done - sent) * 1000.0)
+                    lat.append((stopped[seen] - sent) * 1000.0)
                 time.sleep(0.2)
             cpu = (_cpu_s() - cpu0) / (time.perf_counter() - wall0)
             flooded = flood.result(timeout=seconds + 30)
@@ -201,7 +225,8 @@ def mqtt_flood(args) -> dict:
             if monitor is not None:
                 monitor.cancel()
             stopper.close()
-            pilot.kill()
+            if pilot is not None:
+                pilot.kill()
             if flood:
                 flood.kill()
             _stop_daemon(daemon, loop, thread)
@@ -377,6 +402,7 @@ def serial_flood(args) -> dict:
 
 ATTACKS = {
     "mqtt_flood": mqtt_flood,
+    "mqtt_flood_pilot": mqtt_flood_pilot,
     "mqtt_oversize": mqtt_oversize,
     "mqtt_open": mqtt_open,
     "serial_flood": serial_flood,

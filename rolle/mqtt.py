@@ -243,6 +243,7 @@ class Bridge:
             "stop": Bucket(STOP_RATE_HZ, STOP_BURST),
         }
         self._answers = Bucket(ANSWER_RATE_HZ, ANSWER_BURST)
+        self._refusable = Bucket(ANSWER_RATE_HZ, ANSWER_BURST)  # drives while another drives
 
     def topic(self, name: str) -> str:
         return self.prefix + name
@@ -311,6 +312,12 @@ class Bridge:
             return True  # not ours to limit: answered as an unknown topic, once decoded
         if link == "main" and kind in STOP_DROPS and start < self._fence:
             self.dropped["stopped"] += 1  # it was on its way before the latest stop
+            return False
+        # Another pilot drives: this one would be refused (another_pilot) once decoded.
+        # Only as many are decoded as can be answered; the rest are not worth decoding.
+        refused = kind == "drive" and self.session.control == "other"
+        if refused and not self._refusable.take():
+            self.dropped["unanswered"] += 1
             return False
         return self._within_rate(kind)
 
