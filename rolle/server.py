@@ -687,17 +687,26 @@ async def _messages(ws: web.WebSocketResponse):
     """The websocket's messages, parsed, as lists to carry out in order: each message the
     moment it arrives (a lone drive waits for nothing), then, together, the ones that were
     already waiting behind it, in `stop_first` order. Ends when the websocket does."""
+    loop = asyncio.get_running_loop()
     while True:
         msg = await ws.receive()
         if msg.type in _ENDS:
             return
         yield [_read(msg)]
+        # What aiohttp holds parsed already (its buffer is bounded: flow control). A receive
+        # that had to wait for the loop ends the batch: what it brings was not waiting.
         waiting: list[dict | Refused] = []
-        while True:  # as many as aiohttp holds parsed: its buffer is bounded (flow control)
+        waited = False
+        while not waited:
+            turn: list[bool] = []
+            handle = loop.call_soon(turn.append, True)  # runs only if receive lets the loop run
             try:
                 msg = await ws.receive(timeout=_NOW)
             except TimeoutError:
                 break
+            finally:
+                handle.cancel()
+            waited = bool(turn)
             if msg.type in _ENDS:
                 yield stop_first(waiting)
                 return
