@@ -12,10 +12,11 @@ from __future__ import annotations
 import threading
 import time
 
+import pytest
 from test_pilot_session import FakeCar, FakePilot, Plug, TapPort, session_running, until
 
 from rolle.pilot.protocol import BUTTON_STOP, Info, LineReader, Reading, format_reading
-from rolle.pilot.session import INBOX_MAX, _Inbox
+from rolle.pilot.session import INBOX_MAX, _Inbox, _key, _raw_key, _Skimmer
 
 
 class FloodPort(TapPort):
@@ -101,6 +102,37 @@ def test_the_inbox_keeps_the_newest_drive_and_every_reading_that_changes_somethi
     assert inbox.collapsed == 6
     inbox.put([r(0.8, 0.0)], lines)  # after a take the next reading is news again
     assert inbox.take() == [r(0.8, 0.0)] and woken == [1, 1]
+
+
+@pytest.mark.parametrize("takeovers", [True, False])
+def test_a_line_s_raw_key_tells_apart_what_its_parsed_key_tells_apart(takeovers):
+    # The reader thread skips lines by their raw key: equal raw keys must mean equal keys.
+    sticks = [0, 49, 50, 51, 99, 100, 101, 999, 1000]
+    readings = [
+        Reading(seq, s * sign / 1000, t * tsign / 1000, b, f, taps, 0, modes)
+        for seq, (s, t) in enumerate((s, t) for s in sticks for t in sticks)
+        for sign, tsign in ((1, 1), (-1, -1))
+        for b, f, taps, modes in ((0, 0, 0, 0), (2, 0, 0, 0), (0, 1, 0, 0), (0, 0, 3, None))
+    ]
+    by_raw: dict = {}
+    for reading in readings:
+        line = format_reading(reading).rstrip(b"\n")
+        by_raw.setdefault(_raw_key(line, takeovers), set()).add(_key(reading, takeovers))
+    assert None not in by_raw
+    assert all(len(keys) == 1 for keys in by_raw.values())
+    assert len(by_raw) == len({_key(r, takeovers) for r in readings})  # and no coarser
+
+
+def test_the_reader_parses_only_the_newest_line_of_a_run():
+    lines = LineReader()
+    skim = _Skimmer(lines)
+    run = b"".join(format_reading(r(0.01 * i, 0.5)) for i in range(50))
+    stop = format_reading(r(0.0, 0.5, BUTTON_STOP))
+    got = skim.messages(run + stop + run)
+    first, newest = r(0.0, 0.5), r(0.49, 0.5)  # of each run, the first (a change) and newest
+    assert got == [first, newest, r(0.0, 0.5, BUTTON_STOP), first, newest]
+    assert skim.skipped == 2 * 48  # 48 of each 50 went unparsed
+    assert lines.counts["good"] == 5
 
 
 def test_a_full_inbox_holds_the_reader_until_the_loop_takes():

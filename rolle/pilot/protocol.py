@@ -273,7 +273,12 @@ class LineReader:
         return sum(n for k, n in self.counts.items() if k != "good")
 
     def feed(self, data: bytes) -> list[Message]:
-        out: list[Message] = []
+        return [m for m in map(self.parse, self.lines(data)) if m is not None]
+
+    def lines(self, data: bytes) -> list[bytes]:
+        """The whole lines `data` completes, without their newlines; the rest is kept for
+        the next call. An overlong line is dropped (and counted) as it goes."""
+        out: list[bytes] = []
         start = 0
         while True:
             nl = data.find(b"\n", start)
@@ -292,13 +297,18 @@ class LineReader:
                 continue
             line = bytes(self._buf)
             self._buf.clear()
-            if not line.strip(b"\r"):
-                continue  # blank lines are not noise worth counting
-            try:
-                out.append(parse_line(line))
-                self.counts["good"] += 1
-            except LineError as exc:
-                self._count(exc)
+            if line.strip(b"\r"):
+                out.append(line)  # blank lines are not noise worth counting
+
+    def parse(self, line: bytes) -> Message | None:
+        """One whole line to a message, counted as good; None (counted by reason) if bad."""
+        try:
+            msg = parse_line(line)
+        except LineError as exc:
+            self._count(exc)
+            return None
+        self.counts["good"] += 1
+        return msg
 
     def _count(self, exc: LineError) -> None:
         self.counts[exc.reason] += 1

@@ -9,13 +9,14 @@ own command timeout would. When the car latches its throttle (a stop or a
 failsafe), the link disarms: the Pilot's throttle stays 0 until centred.
 A press of the steering stick asks the car for the other mode (`toggle_mode`).
 
-The reader thread parses the lines itself and hands the loop only readings that
+The reader thread reads the lines itself and hands the loop only readings that
 matter (`_Inbox`): a port that sends far more than the Pilot's 50 a second (a broken
-board, a hostile device) cannot flood the loop. Readings that change nothing but the
-sticks collapse into the newest while the loop is busy; one that changes a button,
-a fault, a press count, or the throttle's centred or the sticks' takeover state, is
-always kept, in order. When too many such wait, the thread stops reading the port
-until the loop has taken them.
+board, a hostile device) cannot flood the loop. Of each run of readings that change
+nothing but the sticks, only the newest is parsed (`_Skimmer`) and kept; one that
+changes a button, a fault, a press count, whether the throttle is centred or (in
+autonomous mode) the sticks' takeover threshold, is always kept, in order. The loop
+takes them at most every 10 ms; when 16 wait, the thread stops reading the port until
+the loop has taken them.
 
 `rolle pilot` gives it a car behind a websocket (transmitter.py); the daemon
 gives it a car API session (local.py). Same code, same failsafe.
@@ -46,6 +47,7 @@ from rolle.pilot.link import (
     ToggleRecord,
 )
 from rolle.pilot.protocol import (
+    AXIS_FULL,
     VERSION,
     VERSIONS,
     Info,
@@ -61,6 +63,13 @@ READ_TIMEOUT_S = 0.1  # how long a blocked read may delay closing the port
 WRITE_TIMEOUT_S = 0.5
 INBOX_MAX = 16  # kept readings waiting for the loop; beyond, the reader thread waits
 FULL_PAUSE_S = 0.02  # after a full batch the loop takes the next one this much later
+# The loop takes readings at most this often (a Pilot sends one every 20 ms): under a
+# flood the car gets the newest drive 100 times a second, not once per read of the port.
+TAKE_EVERY_S = 0.01
+# A read this big is a flood (a Pilot sends one 40-byte line every 20 ms): the reader then
+# pauses a little before the next, so its parsing does not hold the GIL the loop needs.
+FLOOD_BYTES = 1024
+FLOOD_PAUSE_S = 0.002
 
 
 class Car(Protocol):
@@ -158,12 +167,74 @@ def _why(exc: BaseException) -> str:
     return text.splitlines()[0]
 
 
-def _key(r: Reading) -> tuple:
+def _key(r: Reading, takeovers: bool = True) -> tuple:
     """What a reading means to the link, beyond the sticks' exact values: readings with
-    equal keys one after another differ only in where the sticks are."""
-    pushed = max(abs(r.steering), abs(r.throttle))
-    tier = 2 if pushed >= TAKEOVER_START else 1 if pushed >= TAKEOVER_END else 0
+    equal keys one after another differ only in where the sticks are. With `takeovers`
+    (autonomous mode) the sticks crossing the takeover thresholds counts too."""
+    tier = 0
+    if takeovers:
+        pushed = max(abs(r.steering), abs(r.throttle))
+        tier = 2 if pushed >= TAKEOVER_START else 1 if pushed >= TAKEOVER_END else 0
     return (r.buttons, r.faults, r.taps, r.laps, r.modes, abs(r.throttle) < CENTRED, tier)
+
+
+# The same thresholds in the wire's thousandths, for lines not yet parsed.
+_CENTRED = round(CENTRED * AXIS_FULL)
+_START, _END = round(TAKEOVER_START * AXIS_FULL), round(TAKEOVER_END * AXIS_FULL)
+
+
+def _raw_key(line: bytes, takeovers: bool = True) -> tuple | None:
+    """A reading line's `_key`, read cheaply from its text without checking it: two lines
+    with equal raw keys would parse to readings with equal keys. None: not such a line."""
+    star = line.rfind(b"*")
+    parts = line[:star].split(b",")
+    if star < 0 or not line.startswith(b"RP") or len(parts) < 6:
+        return None
+    try:
+        steering, throttle = int(parts[2]), int(parts[3])
+    except ValueError:
+        return None
+    tier = 0
+    if takeovers:
+        pushed = max(abs(steering), abs(throttle))
+        tier = 2 if pushed >= _START else 1 if pushed >= _END else 0
+    return (parts[0], tuple(parts[4:]), abs(throttle) < _CENTRED, tier)
+
+
+class _Skimmer:
+    """In the reader thread: which lines are worth parsing. Of a run of reading lines with
+    equal raw keys only the newest is parsed (and checked): the inbox would keep only it.
+    A flood then costs a split and two int() a line, not a full parse."""
+
+    def __init__(self, lines: LineReader) -> None:
+        self.lines = lines
+        self._last: tuple | None = None  # the raw key of the last good reading
+        self.skipped = 0
+
+    def messages(self, data: bytes, takeovers: bool = True) -> list:
+        out: list = []
+        held = None  # the newest line of the current run, not parsed yet
+        for line in self.lines.lines(data):
+            key = _raw_key(line, takeovers)
+            if key is not None and key == self._last:
+                if held is not None:
+                    self.skipped += 1
+                held = line
+                continue
+            if held is not None:
+                self._parse(held, out)
+                held = None
+            if self._parse(line, out):
+                self._last = key
+        if held is not None:
+            self._parse(held, out)
+        return out
+
+    def _parse(self, line: bytes, out: list) -> bool:
+        msg = self.lines.parse(line)
+        if msg is not None:
+            out.append(msg)
+        return isinstance(msg, Reading)
 
 
 class _Inbox:
@@ -182,19 +253,22 @@ class _Inbox:
         self._asked = False
         self._last_key: tuple | None = None
         self.closed = False
+        self.takeovers = True  # set by the loop: autonomous, so the takeover thresholds count
         self.collapsed = 0  # readings replaced by a newer one before the loop saw them
         self.counts: dict[str, int] = {}  # the line counts as the thread last left them
         self.last_error: LineError | None = None
 
-    def put(self, messages: list, lines: LineReader) -> None:
-        """From the thread: one chunk's messages (Status lines are echoes: not ours)."""
+    def put(self, messages: list, lines: LineReader, skipped: int = 0) -> None:
+        """From the thread: one chunk's messages (Status lines are echoes: not ours), and
+        how many readings were skipped unparsed before them (they count as collapsed)."""
         wake = False
         with self._cond:
             self.counts = dict(lines.counts)
             self.last_error = lines.last_error
+            self.collapsed += skipped
             for msg in messages:
                 if isinstance(msg, Reading):
-                    key = _key(msg)
+                    key = _key(msg, self.takeovers)
                     same, self._last_key = key == self._last_key, key
                     if same and self._items and isinstance(self._items[-1], Reading):
                         self._items[-1] = msg
@@ -241,6 +315,7 @@ class _Reader(threading.Thread):
         super().__init__(name=f"pilot-reader {ser.port}", daemon=True)
         self.ser = ser
         self.lines = lines
+        self.skim = _Skimmer(lines)
         self.inbox = inbox
         self.on_error = on_error
         self._stopping = threading.Event()
@@ -250,7 +325,11 @@ class _Reader(threading.Thread):
             while not self._stopping.is_set():
                 data = self.ser.read(self.ser.in_waiting or 1)
                 if data:
-                    self.inbox.put(self.lines.feed(data), self.lines)
+                    skipped = self.skim.skipped
+                    messages = self.skim.messages(data, self.inbox.takeovers)
+                    self.inbox.put(messages, self.lines, self.skim.skipped - skipped)
+                if len(data) >= FLOOD_BYTES:
+                    self._stopping.wait(FLOOD_PAUSE_S)
         except Exception as exc:
             if self._stopping.is_set():
                 return
@@ -302,6 +381,7 @@ class PilotSession:
         self._car_was_latched = False
         self.pilot_version = VERSION  # the protocol the Pilot last spoke; status lines use it
         self._inbox: _Inbox | None = None  # the open port's, from its reader thread
+        self._took_at = -TAKE_EVERY_S  # when the loop last took readings from it
 
     # -- the outer loop: open, pump, and reopen --
 
@@ -359,7 +439,7 @@ class PilotSession:
 
         def wake() -> None:
             with contextlib.suppress(RuntimeError):  # the loop may be gone already
-                loop.call_soon_threadsafe(self._on_batch)
+                loop.call_soon_threadsafe(self._on_wake)
 
         self._inbox = _Inbox(wake)
         reader = _Reader(
@@ -416,13 +496,24 @@ class PilotSession:
 
     # -- on the loop, as bytes arrive --
 
+    def _on_wake(self) -> None:
+        loop = asyncio.get_running_loop()
+        wait = self._took_at + TAKE_EVERY_S - loop.time()
+        if wait > 0:
+            loop.call_later(wait, self._on_batch)
+        else:
+            self._on_batch()
+
     def _on_batch(self) -> None:
         inbox = self._inbox
         if inbox is None:
             return
+        loop = asyncio.get_running_loop()
+        self._took_at = loop.time()
+        inbox.takeovers = self.car.status().mode == "autonomous"
         items = inbox.take()
         if len(items) >= INBOX_MAX:  # a flood of readings that matter: pace the loop
-            asyncio.get_running_loop().call_later(FULL_PAUSE_S, self._on_batch)
+            loop.call_later(FULL_PAUSE_S, self._on_batch)
         for msg in items:
             if not self.open or inbox is not self._inbox:
                 return  # in flight when the port closed
