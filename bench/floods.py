@@ -8,7 +8,7 @@ then one with its counts when it ends (or when told to stop with SIGTERM):
     python bench/floods.py big PORT TOPIC MEGABYTES       # one PUBLISH, streamed
     python bench/floods.py pty FD RATE SECONDS            # Pilot readings into a pty
     python bench/floods.py pilot URL                      # a websocket pilot that holds control
-    python bench/floods.py rtt URL COUNT HZ               # a viewer's round trips
+    python bench/floods.py rtt URL HZ                     # a viewer's round trips, until EOF
 """
 
 from __future__ import annotations
@@ -144,30 +144,40 @@ async def pilot(url: str) -> None:
         await ws.close()
 
 
-async def rtt(url: str, count: int, hz: float) -> None:
-    """A viewer's round trips: a message the daemon answers (an unknown type: an error)."""
+async def rtt(url: str, hz: float) -> None:
+    """A viewer's round trips, `hz` a second until stdin closes: a message the daemon
+    answers (an unknown type: an error). Each as [sent (perf_counter), ms]; a ping still
+    unanswered at the end counts with the time it has waited so far."""
     import aiohttp
 
-    rtts = []
+    loop = asyncio.get_running_loop()
+    rtts: list[list[float]] = []
     async with aiohttp.ClientSession() as s:
         ws = await s.ws_connect(f"{url}/ws", headers=BEARER)
-        _say(ready=True)
-        for _ in range(count):
-            sent = time.perf_counter()
-            await ws.send_json({"type": "rtt"})
-            while True:
-                msg = await ws.receive(timeout=30)
+        answered = asyncio.Event()
+
+        async def answers() -> None:
+            async for msg in ws:
                 if (
                     msg.type == aiohttp.WSMsgType.TEXT
                     and json.loads(msg.data).get("about") == "rtt"
                 ):
-                    break
-                if msg.type not in (aiohttp.WSMsgType.TEXT, aiohttp.WSMsgType.BINARY):
-                    raise SystemExit(f"the viewer's websocket ended: {msg.type}")
-            rtts.append((time.perf_counter() - sent) * 1000.0)
+                    answered.set()
+
+        reading = asyncio.create_task(answers())
+        closed = loop.run_in_executor(None, sys.stdin.read)
+        _say(ready=True)
+        while not closed.done():
+            answered.clear()
+            sent = time.perf_counter()
+            await ws.send_json({"type": "rtt"})
+            await asyncio.wait([asyncio.ensure_future(answered.wait()), closed],
+                               return_when=asyncio.FIRST_COMPLETED)  # fmt: skip
+            rtts.append([sent, (time.perf_counter() - sent) * 1000.0])
             await asyncio.sleep(1.0 / hz)
+        reading.cancel()
         await ws.close()
-    _say(rtt_ms=rtts)
+    _say(rtt=rtts)
 
 
 def main(argv: list[str]) -> None:
@@ -181,7 +191,7 @@ def main(argv: list[str]) -> None:
     elif kind == "pilot":
         asyncio.run(pilot(rest[0]))
     elif kind == "rtt":
-        asyncio.run(rtt(rest[0], int(rest[1]), float(rest[2])))
+        asyncio.run(rtt(rest[0], float(rest[1])))
     else:
         raise SystemExit(f"unknown kind {kind!r}")
 

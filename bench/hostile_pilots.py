@@ -61,6 +61,9 @@ def add_arguments(ap) -> None:
                     help="mqtt_flood: messages a second (default 10000)")  # fmt: skip
     ap.add_argument("--serial-rate", type=float, default=28000.0,
                     help="serial_flood: readings a second (default 28000)")  # fmt: skip
+    ap.add_argument("--bus-write-us", type=float, default=250.0,
+                    help="serial_flood: what a PCA9685 block write costs, as the Pi's I2C at "
+                         "400 kHz does (default 250; the fake bus alone takes ~0)")  # fmt: skip
 
 
 def _cpu_s() -> float:
@@ -108,6 +111,14 @@ class _Child:
         self.proc.stdin.write(line + "\n")
         self.proc.stdin.flush()
         return json.loads(self.proc.stdout.readline())
+
+    def end(self, timeout: float = 60) -> dict:
+        """Closes its stdin (the sign to finish) and returns its last JSON line."""
+        self.proc.stdin.close()
+        out = self.proc.stdout.read()
+        self.proc.wait(timeout)
+        lines = [x for x in out.splitlines() if x.startswith("{")]
+        return json.loads(lines[-1]) if lines else {}
 
     def result(self, timeout: float = 60) -> dict:
         out, _ = self.proc.communicate(timeout=timeout)
@@ -349,14 +360,28 @@ def mqtt_open(args) -> dict:
 # -- the serial Pilot --
 
 
-def _rtts(url: str, count: int, hz: float) -> dict:
-    out = _Child("rtt", url, str(count), str(hz)).result(timeout=120 + count / hz)
-    rtt = out.get("rtt_ms") or [float("nan")]
+def _rtt_summary(rtts: list, start: float, end: float) -> dict:
+    """The round trips of the pings sent between `start` and `end` (perf_counter)."""
+    ms = [r for sent, r in rtts if start <= sent < end] or [float("nan")]
     return {
-        "p50_ms": round(statistics.median(rtt), 2),
-        "p99_ms": round(percentile(rtt, 99), 2),
-        "max_ms": round(max(rtt), 2),
+        "p50_ms": round(statistics.median(ms), 2),
+        "p99_ms": round(percentile(ms, 99), 2),
+        "max_ms": round(max(ms), 2),
+        "pings": len(ms),
     }
+
+
+def _slow_bus(bus, seconds: float) -> None:
+    """Each block write takes `seconds`, as on the Pi's I2C (the fake bus is instant)."""
+    if seconds <= 0:
+        return
+    write = bus.write_i2c_block_data
+
+    def slow(*a, **kw):
+        write(*a, **kw)
+        time.sleep(seconds)  # smbus2's ioctl blocks the caller, without the GIL
+
+    bus.write_i2c_block_data = slow
 
 
 def serial_flood(args) -> dict:
@@ -369,6 +394,7 @@ def serial_flood(args) -> dict:
     notices: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
         daemon, loop, thread = _daemon(tmp, pilot={"serial": path})
+        _slow_bus(daemon.hw.bus, args.bus_write_us / 1e6)
         steer = channel_register(daemon.cfg.steering.channel)
         drives = [0]
         daemon.hw.bus.on_write(
@@ -377,19 +403,29 @@ def serial_flood(args) -> dict:
         loop.call_soon_threadsafe(lambda: daemon.car.subscribe(notices.append))
         url = f"http://127.0.0.1:{daemon.port}"
         seconds = 8.0
+        probe = None
         try:
             time.sleep(2.0)
-            quiet = _rtts(url, 100, 20.0)
+            probe = _Child("rtt", url, "20", stdin=True)  # connected before the flood
+            quiet_from = time.perf_counter()
+            time.sleep(5.0)
             before = drives[0]
+            flood_from = time.perf_counter()
             flood = _Child("pty", str(master), str(args.serial_rate), str(seconds),
                            pass_fds=(master,))  # fmt: skip
-            flooded_rtt = _rtts(url, int((seconds - 1.0) * 20), 20.0)
             sent = flood.result(timeout=seconds + 60)
+            flood_to = time.perf_counter()
             reached = drives[0] - before
+            time.sleep(2.0)
+            rtts = probe.end(timeout=600)["rtt"]
         finally:
+            if probe is not None:
+                probe.kill()
             _stop_daemon(daemon, loop, thread)
             os.close(master)
             os.close(slave)
+        quiet = _rtt_summary(rtts, quiet_from, flood_from)
+        flooded_rtt = _rtt_summary(rtts, flood_from, flood_to)
     stops = [n for n in notices if n.get("type") == "failsafe" and n.get("code") == "stop_pressed"]
     return {
         "flood": sent,
@@ -397,6 +433,7 @@ def serial_flood(args) -> dict:
         "rtt_flood": flooded_rtt,
         "steering_writes_during_flood": reached,
         "stop_presses_acted_on": len(stops),
+        "bus_write_us": args.bus_write_us,
     }
 
 
