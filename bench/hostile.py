@@ -71,6 +71,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT / "tests"))
 
+import hostile_pilots  # noqa: E402  (the MQTT and serial Pilot attacks)
 from control_latency import percentile, start_daemon_thread  # noqa: E402
 from serve import TOKEN  # noqa: E402
 
@@ -659,7 +660,7 @@ def main() -> None:
     )
     ap.add_argument(
         "--only",
-        choices=[*SCENARIOS, "kill", "neutral", *MODEL_ATTACKS],
+        choices=[*SCENARIOS, "kill", "neutral", *MODEL_ATTACKS, *hostile_pilots.ATTACKS],
         help="one scenario (default: all)",
     )
     ap.add_argument(
@@ -670,6 +671,7 @@ def main() -> None:
     )
     ap.add_argument("--load", nargs=3, metavar=("KIND", "URL", "N"), help=argparse.SUPPRESS)
     ap.add_argument("--probe", nargs=3, metavar=("URL", "M", "S"), help=argparse.SUPPRESS)
+    hostile_pilots.add_arguments(ap)
     args = ap.parse_args()
     if args.probe:
         url, m, n = args.probe
@@ -681,7 +683,8 @@ def main() -> None:
         return
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(args.nofile, hard), hard))
-    names = [args.only] if args.only else [*SCENARIOS, "kill", "neutral", *MODEL_ATTACKS]
+    everything = [*SCENARIOS, "kill", "neutral", *MODEL_ATTACKS, *hostile_pilots.ATTACKS]
+    names = [args.only] if args.only else everything
     for name in names:
         if name == "neutral":
             for row in neutral_start_to_write(args.neutrals):
@@ -689,6 +692,9 @@ def main() -> None:
             continue
         if name in MODEL_ATTACKS:
             print(json.dumps(model_attack(name, args.rounds)), flush=True)
+            continue
+        if name in hostile_pilots.ATTACKS:
+            print(json.dumps({"scenario": name, **hostile_pilots.ATTACKS[name](args)}), flush=True)
             continue
         row = kill_to_neutral(args.kills) if name == "kill" else scenario(name, args)
         print(json.dumps({"scenario": name, **row} if name == "kill" else row), flush=True)
