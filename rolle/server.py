@@ -95,15 +95,23 @@ def _refused(exc: Refused) -> web.Response:
 # -- access --
 
 
-def _token_of(request: web.Request) -> str | None:
+def _credential(request: web.Request) -> tuple[str | None, str | None]:
+    """The token the request carries and where: "bearer", "query", "cookie" (or None).
+
+    An empty `?token=` or an Authorization header other than Bearer is no token: the
+    cookie, if any, is what authenticates such a request."""
     auth = request.headers.get("Authorization", "")
     if auth.startswith("Bearer "):
-        return auth[7:].strip()
-    return request.query.get("token") or request.cookies.get(COOKIE)
+        return auth[7:].strip(), "bearer"
+    if request.query.get("token"):
+        return request.query["token"], "query"
+    if COOKIE in request.cookies:
+        return request.cookies[COOKIE], "cookie"
+    return None, None
 
 
 def _authorised(request: web.Request) -> bool:
-    given = _token_of(request)
+    given, _where = _credential(request)
     want = request.app[SITE].token
     return given is not None and hmac.compare_digest(given.encode(), want.encode())
 
@@ -131,8 +139,7 @@ def _foreign(request: web.Request) -> bool:
     site = request.headers.get("Sec-Fetch-Site")
     if site is not None:
         return site not in ("same-origin", "none")
-    by_cookie_only = not request.headers.get("Authorization") and "token" not in request.query
-    return by_cookie_only and COOKIE in request.cookies
+    return _credential(request)[1] == "cookie"
 
 
 @web.middleware

@@ -113,3 +113,27 @@ async def test_a_foreign_origin_with_the_token_is_still_refused(daemon, model):
     async with d.session.post(f"{d.url}/api/models", data=form(model), headers=headers) as r:
         assert r.status == 403
     assert uploaded(d) == []
+
+
+@pytest.mark.parametrize(
+    "params, headers",
+    [
+        ({"token": ""}, {}),  # an empty ?token= is no token: the cookie is what is left
+        ({"token": ""}, {"Authorization": "Basic dXNlcjpwYXNz"}),
+        ({}, {"Authorization": "Basic dXNlcjpwYXNz"}),  # nor is another scheme's header
+    ],
+    ids=["empty-token", "empty-token-and-basic", "basic"],
+)
+async def test_a_cookie_is_still_only_a_cookie_beside_an_empty_token_or_another_scheme(
+    daemon, model, params, headers
+):
+    d = daemon
+    await logged_in(d)
+    async with d.session.post(
+        f"{d.url}/api/models", data=form(model), params=params, headers=headers
+    ) as r:
+        assert r.status == 403
+        assert (await r.json())["code"] == "forbidden_origin"
+    assert uploaded(d) == []
+    async with d.session.get(f"{d.url}/api/status", params=params, headers=headers) as r:
+        assert r.status == 200  # reading still works with the cookie alone
