@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from urllib.parse import urlsplit
 
 from aiohttp import WSMsgType, web
+from aiohttp.http_exceptions import HttpProcessingError
 
 from rolle.car import Car, Refused, Session, codes, command_value
 from rolle.errors import UserError
@@ -37,6 +38,12 @@ MAX_CONTROL_BYTES = 4096  # a control message is tiny; anything bigger is refuse
 MAX_WS_BYTES = 4 * MAX_CONTROL_BYTES  # beyond this aiohttp closes the socket (1009)
 MAX_JSON_DEPTH = 32  # a control message is at most three levels deep (calibrate)
 UPLOAD_IDLE_S = 10.0  # an upload whose body stops arriving for this long is abandoned
+MAX_REVIEW_BODY = 1024 * 1024  # a list of frame ranges; far below a model upload
+MAX_UPLOAD_BODY = MAX_MODEL_BYTES + 1024 * 1024  # the model and its multipart framing
+# After refusing a body, this much more of it (at most) is read and dropped before the
+# connection is closed, so that the answer reaches the client ahead of the close.
+LINGER_BYTES = 1024 * 1024
+LINGER_S = 1.0
 OUTBOX = 256
 # Frames a second shared out among the watchers (every client but the pilot's): up to 37
 # watchers each get every frame at 32 fps; 200 get about 6 fps each, so a crowd cannot
@@ -158,6 +165,85 @@ async def access(request: web.Request, handler):
     return await handler(request)
 
 
+# -- bodies --
+# Every body is bounded while it streams, whether it comes with a Content-Length or
+# chunked: a declared length over the route's limit is refused before a byte is read,
+# and a reader stops at the limit. A body left unread (refused, or sent where none is
+# wanted) is never drained for long: the answer goes out, then the connection closes.
+
+BODY_LIMITS = {  # (method, route): the largest body it takes; any other: MAX_CONTROL_BYTES
+    ("PUT", "/api/runs/{id}/excluded"): MAX_REVIEW_BODY,
+    ("POST", "/api/runs/{id}/score"): MAX_REVIEW_BODY,
+    ("POST", "/api/models"): MAX_UPLOAD_BODY,
+}
+
+
+def _body_limit(request: web.Request) -> int:
+    route = request.match_info.route.resource
+    name = route.canonical if route is not None else ""
+    return BODY_LIMITS.get((request.method, name), MAX_CONTROL_BYTES)
+
+
+def _too_large(limit: int) -> web.Response:
+    return _error("too_large", f"the body is larger than {limit} bytes", 413)
+
+
+@web.middleware
+async def bodies(request: web.Request, handler):
+    limit = _body_limit(request)
+    if (request.content_length or 0) > limit:
+        resp = _too_large(limit)
+    else:
+        resp = await handler(request)
+    if not request.content.at_eof() and not isinstance(resp, web.WebSocketResponse):
+        await _hang_up(request, resp)
+    return resp
+
+
+async def _hang_up(request: web.Request, resp: web.StreamResponse) -> None:
+    """Send the answer, read and drop at most LINGER_BYTES more within LINGER_S (a close
+    with unread data resets the connection, and the client could lose the answer), and
+    close the connection."""
+    resp.force_close()
+    try:
+        if not resp.prepared:
+            await resp.prepare(request)
+        await resp.write_eof()
+        dropped = 0
+        async with asyncio.timeout(LINGER_S):
+            while dropped < LINGER_BYTES and not request.content.at_eof():
+                chunk = await request.content.read(LINGER_BYTES - dropped)
+                if not chunk:
+                    break
+                dropped += len(chunk)
+    except (TimeoutError, ConnectionError, HttpProcessingError):
+        pass
+    if request.protocol is not None:
+        request.protocol.force_close()
+
+
+async def _body(request: web.Request, limit: int) -> bytes:
+    """The request's body as it streams in: 413 once it passes `limit` (nothing more is
+    read), 408 when it stops arriving for UPLOAD_IDLE_S."""
+    parts, size = [], 0
+    try:
+        while True:
+            async with asyncio.timeout(UPLOAD_IDLE_S):
+                chunk = await request.content.read(min(64 * 1024, limit + 1 - size))
+            if not chunk:
+                return b"".join(parts)
+            size += len(chunk)
+            if size > limit:
+                raise _Refusal(413, "too_large", f"the body is larger than {limit} bytes")
+            parts.append(chunk)
+    except TimeoutError:
+        raise _Refusal(
+            408, codes.BAD_MESSAGE, f"the body stopped arriving for {UPLOAD_IDLE_S:g} s"
+        ) from None
+    except HttpProcessingError as exc:  # a broken chunked encoding, say
+        raise _Refusal(400, codes.BAD_MESSAGE, f"unreadable body: {exc.message}") from None
+
+
 # -- pages --
 
 
@@ -257,7 +343,6 @@ async def run_delete(request: web.Request) -> web.Response:
 # rolle.jobs in a thread, answer. Errors are {"error": text, "code": code}.
 
 JOBS: web.AppKey[Jobs] = web.AppKey("jobs")
-MAX_REVIEW_BODY = 1024 * 1024  # a list of frame ranges; far below a model upload
 FRAME_CACHE = "private, max-age=86400"  # a recorded frame never changes
 
 
@@ -281,17 +366,15 @@ def _review_run(request: web.Request) -> str:
 
 
 async def _json_object(request: web.Request) -> dict:
-    if (request.content_length or 0) > MAX_REVIEW_BODY:
-        raise _Refusal(413, "too_large", f"the body is larger than {MAX_REVIEW_BODY} bytes")
-    raw = await request.read()
-    if len(raw) > MAX_REVIEW_BODY:
-        raise _Refusal(413, "too_large", f"the body is larger than {MAX_REVIEW_BODY} bytes")
+    raw = await _body(request, MAX_REVIEW_BODY)
     try:
-        body = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise _Refusal(400, "bad_message", f"not valid JSON: {exc}") from None
+        body = _decode(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise _Refusal(400, codes.BAD_MESSAGE, f"not valid JSON: {exc}") from None
+    except Refused as exc:
+        raise _Refusal(400, exc.code, exc.text) from None
     if not isinstance(body, dict):
-        raise _Refusal(400, "bad_message", "the body must be a JSON object")
+        raise _Refusal(400, codes.BAD_MESSAGE, "the body must be a JSON object")
     return body
 
 
@@ -550,9 +633,9 @@ def _too_deep(msg) -> bool:
     return False
 
 
-def _parse(text: str) -> dict:
-    if len(text) > MAX_CONTROL_BYTES:
-        raise _bad(f"message too large ({len(text)} bytes; the limit is {MAX_CONTROL_BYTES})")
+def _decode(text: str):
+    """JSON as every door takes it (websocket messages, HTTP bodies): finite numbers
+    within a float's range, at most MAX_JSON_DEPTH levels deep; Refused otherwise."""
     try:
         msg = json.loads(
             text,
@@ -563,11 +646,18 @@ def _parse(text: str) -> dict:
     except Refused:
         raise
     except RecursionError:  # nesting deeper than the interpreter's stack: still just bad input
-        raise _bad(f"message nested deeper than {MAX_JSON_DEPTH} levels") from None
+        raise _bad(f"nested deeper than {MAX_JSON_DEPTH} levels") from None
     except ValueError as exc:
         raise _bad(f"not valid JSON: {exc}") from None
     if text.count("{") + text.count("[") > MAX_JSON_DEPTH and _too_deep(msg):
-        raise _bad(f"message nested deeper than {MAX_JSON_DEPTH} levels")
+        raise _bad(f"nested deeper than {MAX_JSON_DEPTH} levels")
+    return msg
+
+
+def _parse(text: str) -> dict:
+    if len(text) > MAX_CONTROL_BYTES:
+        raise _bad(f"message too large ({len(text)} bytes; the limit is {MAX_CONTROL_BYTES})")
+    msg = _decode(text)
     if not isinstance(msg, dict):
         raise _bad("a message must be a JSON object with a 'type'")
     if not isinstance(msg.get("type"), str):
@@ -708,7 +798,8 @@ async def websocket(request: web.Request) -> web.StreamResponse:
 
 
 def make_app(car: Car, token: str) -> web.Application:
-    app = web.Application(middlewares=[access], client_max_size=MAX_MODEL_BYTES + 1024 * 1024)
+    # client_max_size: a bound for aiohttp's own readers; the routes read bodies with _body
+    app = web.Application(middlewares=[bodies, access], client_max_size=MAX_REVIEW_BODY)
     app[SITE] = Site(car, token)
     app.router.add_get("/", index)
     app.router.add_static("/static/", STATIC_DIR, append_version=False)
