@@ -154,3 +154,24 @@ def test_a_bad_row_deep_in_a_long_log_is_named_by_its_line(tmp_path):
     rows[4321] = "4321,432.1,images/004321.jpg,0.0,0.0"
     with pytest.raises(RunError, match="line 4323 has 5 fields, expected 7"):
         parse_log(V2 + "\n" + "\n".join(rows) + "\n", "long")
+
+
+def test_the_steering_histogram_bins_values_as_numpy_does():
+    import numpy as np
+
+    from rolle.pipeline.runreader import steering_histogram
+
+    rng = np.random.default_rng(0)
+    for bins in (1, 7, 21):
+        edges = np.linspace(-1.0, 1.0, bins + 1)
+        # values on every edge, and a hair either side of it, and beyond the range
+        values = [
+            *rng.uniform(-1.1, 1.1, 400),
+            *edges,
+            *np.nextafter(edges, 2),
+            *np.nextafter(edges, -2),
+        ]
+        counts, want_edges = np.histogram(np.asarray(values), bins=bins, range=(-1.0, 1.0))
+        got = steering_histogram(values, bins)
+        assert got["counts"] == counts.tolist()
+        assert got["edges"] == [round(float(e), 4) for e in want_edges]

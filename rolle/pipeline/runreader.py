@@ -15,11 +15,12 @@ import zipfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import cv2
-import numpy as np
+from typing import TYPE_CHECKING
 
 from rolle.errors import UserError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 CSV_HEADER = ["frame", "timestamp", "image", "steering", "throttle", "mode", "predicted"]
 # Runs recorded before the `predicted` column: read alike, with `predicted` None.
@@ -94,6 +95,9 @@ class Run:
 
     def load_image(self, sample: Sample) -> np.ndarray:
         """The upright BGR image of a sample."""
+        import cv2  # here, not at the top: rolle.readers' process never decodes a frame
+        import numpy as np
+
         data = np.frombuffer(self.image_bytes(sample), np.uint8)
         img = cv2.imdecode(data, cv2.IMREAD_COLOR)
         if img is None:
@@ -334,11 +338,19 @@ def _open_zip(p: Path) -> Run:
 
 
 def steering_histogram(values, bins: int = 21) -> dict:
-    """Counts of steering values over [-1, 1]; the paper's Fig. 9 shows why this matters."""
-    counts, edges = np.histogram(
-        np.asarray(list(values), dtype=float), bins=bins, range=(-1.0, 1.0)
-    )
-    return {"edges": [round(float(e), 4) for e in edges], "counts": [int(c) for c in counts]}
+    """Counts of steering values over [-1, 1]; the paper's Fig. 9 shows why this matters.
+
+    The bins of numpy.histogram (`range=(-1, 1)`: each bin holds its left edge, the last
+    its right edge too, values outside are not counted), in plain Python: what only reads
+    runs needs no numpy."""
+    step = 2.0 / bins
+    edges = [i * step - 1.0 for i in range(bins)] + [1.0]  # as numpy.linspace makes them
+    counts = [0] * bins
+    for v in values:
+        v = float(v)
+        if -1.0 <= v <= 1.0:
+            counts[min(bins - 1, bisect.bisect_right(edges, v) - 1)] += 1
+    return {"edges": [round(e, 4) for e in edges], "counts": counts}
 
 
 def merge_ranges(ranges: Iterable[tuple[int, int]]) -> list[tuple[int, int]]:

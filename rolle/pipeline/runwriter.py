@@ -18,13 +18,14 @@ import re
 import time
 from datetime import UTC, datetime
 from pathlib import Path
-
-import cv2
-import numpy as np
+from typing import TYPE_CHECKING
 
 from rolle import __version__
 from rolle.config import Config, as_dict
 from rolle.pipeline.runreader import CSV_HEADER
+
+if TYPE_CHECKING:
+    import numpy as np
 
 RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 
@@ -32,6 +33,11 @@ RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 def valid_run_id(run_id: str) -> bool:
     """A run id is a name, never a path: no dots, no slashes, nothing encoded."""
     return bool(RUN_ID.fullmatch(run_id))
+
+
+def image_name(frame: int) -> str:
+    """Where a run keeps frame `frame`'s JPEG, relative to its folder."""
+    return f"images/{frame:06d}.jpg"
 
 
 def run_meta(cfg: Config, source: str) -> dict:
@@ -154,7 +160,7 @@ class RunWriter:
             raise
 
     def image_name(self, frame: int) -> str:
-        return f"images/{frame:06d}.jpg"
+        return image_name(frame)
 
     def write(
         self,
@@ -170,6 +176,8 @@ class RunWriter:
         `mode` is manual, autonomous or takeover; `predicted` is the model's steering for
         this frame (None without a model: the column stays empty).
         """
+        import cv2  # here: what only reads runs (rolle.readers' process) never loads OpenCV
+
         ok, jpg = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         if not ok:
             raise OSError("JPEG encoding failed")
