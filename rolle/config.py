@@ -178,10 +178,19 @@ class ServerConfig:
     port: int = 8080
     token: str = ""  # empty: generated at start and printed
     jpeg_quality: int = 80
+    # Run logs and run details are read in a child process at the lowest CPU priority,
+    # paused while the car drives autonomously (rolle/readers.py): its results kept in
+    # this many MB, its memory limit, and the share of one core it may use.
+    log_cache_mb: float = 32.0
+    log_reader_memory_mb: int = 256
+    log_reader_cpu_share: float = 0.5
 
     def validate(self) -> None:
         _range("server.port", self.port, 0, 65535)
         _range("server.jpeg_quality", self.jpeg_quality, 10, 100)
+        _range("server.log_cache_mb", self.log_cache_mb, 0, 4096)
+        _range("server.log_reader_memory_mb", self.log_reader_memory_mb, 32, 16384)
+        _range("server.log_reader_cpu_share", self.log_reader_cpu_share, 0.01, 1.0)
         if self.token and len(self.token) < 8:
             raise ConfigError("server.token must be at least 8 characters")
 

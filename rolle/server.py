@@ -17,6 +17,7 @@ import logging
 import math
 import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 from urllib.parse import urlsplit
 
 from aiohttp import WSMsgType, web
@@ -28,6 +29,14 @@ from rolle.jobs import JobBusy, Jobs
 from rolle.modelstore import MAX_MODEL_BYTES, ModelNotFound
 from rolle.netguard import NetGuard
 from rolle.pipeline import review, scoring
+from rolle.readers import (
+    RETRY_AFTER_S,
+    ReaderBusy,
+    ReaderFailed,
+    ReaderLimits,
+    ReaderPaused,
+    RunReader,
+)
 from rolle.resources import static_dir
 
 log = logging.getLogger("rolle.server")
@@ -295,10 +304,19 @@ async def runs_list(request: web.Request) -> web.Response:
 
 
 async def run_details(request: web.Request) -> web.Response:
+    car = _car(request)
+    run_id = request.match_info["id"]
     try:
-        return web.json_response(await _car(request).runs.details(request.match_info["id"]))
+        run_dir = car.runs.path(run_id)
+        reader = request.app[READER]
+        body = await _read(
+            reader.details(car.runs.data_dir, run_id, run_dir, car.runs.busy(run_id))
+        )
     except Refused as exc:
         return _refused(exc)
+    except _Refusal as refusal:
+        return refusal.response
+    return web.Response(body=body, content_type="application/json")
 
 
 async def run_zip(request: web.Request) -> web.StreamResponse:
@@ -343,6 +361,7 @@ async def run_delete(request: web.Request) -> web.Response:
 # rolle.jobs in a thread, answer. Errors are {"error": text, "code": code}.
 
 JOBS: web.AppKey[Jobs] = web.AppKey("jobs")
+READER: web.AppKey[RunReader] = web.AppKey("reader", RunReader)
 FRAME_CACHE = "private, max-age=86400"  # a recorded frame never changes
 
 
@@ -351,9 +370,10 @@ def _fail(status: int, code: str, text: str) -> web.Response:
 
 
 class _Refusal(Exception):
-    def __init__(self, status: int, code: str, text: str) -> None:
+    def __init__(self, status: int, code: str, text: str, headers: dict | None = None) -> None:
         super().__init__(text)
         self.response = _fail(status, code, text)
+        self.response.headers.update(headers or {})
 
 
 def _review_run(request: web.Request) -> str:
@@ -378,6 +398,28 @@ async def _json_object(request: web.Request) -> dict:
     return body
 
 
+async def _read(work):
+    """The run reader's answer; its refusals as HTTP ones (503 comes with Retry-After)."""
+    later = {"Retry-After": str(RETRY_AFTER_S)}
+    try:
+        return await work
+    except FileNotFoundError:  # the run was deleted meanwhile
+        raise _Refusal(404, codes.NOT_FOUND, "no such run") from None
+    except ReaderPaused:
+        text = "the car is driving autonomously: runs are read once it is back in manual mode"
+        raise _Refusal(503, codes.BUSY, text, later) from None
+    except ReaderBusy:
+        raise _Refusal(503, codes.BUSY, "many runs are being read; try again", later) from None
+    except ReaderFailed as exc:
+        raise _Refusal(503, codes.BUSY, str(exc), later) from None
+
+
+async def _run_log(request: web.Request) -> tuple[Path, review.RunLog]:
+    """The folder of the request's run and its parsed log."""
+    run_dir = _car(request).runs.path(_review_run(request))
+    return run_dir, await _read(request.app[READER].log(run_dir))
+
+
 def _refusals(handler):
     async def wrapped(request: web.Request) -> web.StreamResponse:
         try:
@@ -389,30 +431,35 @@ def _refusals(handler):
 
 
 @_refusals
-async def run_log(request: web.Request) -> web.Response:
-    car = _car(request)
-    run_id = _review_run(request)
+async def run_log(request: web.Request) -> web.StreamResponse:
+    _run_dir, log = await _run_log(request)
     # Gzip (a quarter of the size, for a phone on the car's Wi-Fi) is made once per change.
     gz = "gzip" in request.headers.get("Accept-Encoding", "")
-    body = await asyncio.to_thread(review.log_body, car.runs.data_dir, run_id, gz)
     headers = {"Vary": "Accept-Encoding", **({"Content-Encoding": "gzip"} if gz else {})}
-    return web.Response(body=body, content_type="application/json", headers=headers)
+    resp = web.StreamResponse(headers={"Content-Type": "application/json", **headers})
+    resp.content_length = len(log.gz) if gz else log.size
+    try:
+        await resp.prepare(request)
+        for chunk in log.chunks(gz):  # a slow client holds one piece, not the whole body
+            await resp.write(chunk)
+        await resp.write_eof()
+    except ConnectionError:  # the client left
+        pass
+    return resp
 
 
 @_refusals
 async def run_frame(request: web.Request) -> web.StreamResponse:
-    car = _car(request)
-    run_id = _review_run(request)
+    _review_run(request)
     text = request.match_info["n"]
     if not (text.isascii() and text.isdigit() and len(text) <= 9):
         return _fail(404, "not_found", "no such frame")
+    run_dir, log = await _run_log(request)
     try:
         # One thread hop reads it all: scrubbing asks for many small frames in a row.
-        jpeg, etag = await asyncio.to_thread(
-            review.frame_jpeg, car.runs.data_dir, run_id, int(text)
-        )
+        jpeg, etag = await asyncio.to_thread(review.frame_jpeg, run_dir, log, int(text))
     except review.FrameNotFound:
-        return _fail(404, "not_found", f"run {run_id} has no frame {text}")
+        return _fail(404, "not_found", f"run {run_dir.name} has no frame {text}")
     headers = {"Cache-Control": FRAME_CACHE, "ETag": etag}
     if etag in request.headers.get("If-None-Match", ""):
         return web.Response(status=304, headers=headers)
@@ -428,9 +475,10 @@ async def run_set_excluded(request: web.Request) -> web.Response:
     body = await _json_object(request)
     if "ranges" not in body:
         return _fail(400, "bad_message", "the body needs 'ranges': [[first, last], ...]")
+    _run_dir, log = await _run_log(request)
     try:
         result = await asyncio.to_thread(
-            review.set_excluded, car.runs.data_dir, run_id, body["ranges"]
+            review.set_excluded, car.runs.data_dir, run_id, log, body["ranges"]
         )
     except review.BadRanges as exc:
         return _fail(400, "bad_message", str(exc))
@@ -480,6 +528,19 @@ async def run_score(request: web.Request) -> web.Response:
 async def _close_jobs(app: web.Application) -> None:
     """On shutdown a running job stops at its next batch."""
     await asyncio.to_thread(app[JOBS].close)
+
+
+def _reader_limits(car: Car) -> ReaderLimits:
+    cfg = car.cfg.server
+    return ReaderLimits(
+        cache_bytes=int(cfg.log_cache_mb * 1024 * 1024),
+        memory_mb=cfg.log_reader_memory_mb,
+        cpu_share=cfg.log_reader_cpu_share,
+    )
+
+
+async def _close_reader(app: web.Application) -> None:
+    await app[READER].close()
 
 
 async def job_status(request: web.Request) -> web.Response:
@@ -810,6 +871,8 @@ def make_app(car: Car, token: str) -> web.Application:
     app.router.add_delete("/api/runs/{id}", run_delete)
     app[JOBS] = Jobs()
     app.on_cleanup.append(_close_jobs)
+    app[READER] = RunReader(_reader_limits(car), may_run=lambda: car.mode != "autonomous")
+    app.on_cleanup.append(_close_reader)
     app.router.add_get("/api/runs/{id}/log", run_log)
     app.router.add_get("/api/runs/{id}/frames/{n}", run_frame)
     app.router.add_put("/api/runs/{id}/excluded", run_set_excluded)

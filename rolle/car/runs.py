@@ -31,10 +31,6 @@ class Runs:
     async def list(self) -> list[dict]:
         return await asyncio.to_thread(runstore.list_runs, self.data_dir, self.busy)
 
-    async def details(self, run_id: str) -> dict:
-        self.path(run_id)
-        return await asyncio.to_thread(runstore.details, self.data_dir, run_id, self.busy(run_id))
-
     def zip_chunks(self, run_id: str) -> Iterator[bytes]:
         """The run folder as zip chunks; each `next()` reads files, so call it in a thread."""
         return runstore.iter_zip(self.path(run_id))

@@ -1,18 +1,24 @@
 """Reviewing a recorded run: its log as JSON columns, its frames one by one, its exclusions.
 
 The page's run view reads a whole run's log at once (20,000 frames for ten minutes
-at 32 fps), then asks for frames as the user scrubs. The parsed log is kept per run
-until its file changes, so scrubbing never reparses it. Exclusions are written to
+at 32 fps), then asks for frames as the user scrubs. `build_log` parses a log into a
+`RunLog`: its JSON columns gzip-compressed (made once, about a quarter of the size) and
+the frame index the frame route needs. It calls a caller's `gate` between slices of
+work; rolle.readers runs it in a low-priority process of its own and keeps the results,
+within a budget of bytes, until the file changes. Exclusions are written to
 run.json (`"excluded": [[first, last], ...]`, inclusive frame numbers); nothing is
 ever deleted.
 """
 
 from __future__ import annotations
 
-import gzip
+import bisect
 import json
+import os
 import threading
-from collections import OrderedDict
+import zlib
+from array import array
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,10 +31,11 @@ from rolle.pipeline.runreader import (
     parse_columns,
 )
 from rolle.pipeline.runstore import run_path
-from rolle.pipeline.runwriter import write_json_atomic
+from rolle.pipeline.runwriter import image_name, write_json_atomic
 
 MAX_RANGES = 10_000  # far more than a person selects; a bound on what a request may ask
-_CACHED_RUNS = 4
+SLICE = 4096  # values turned into JSON, or kilobytes compressed, between two gates
+SEND_CHUNK = 64 * 1024  # a response is written this much at a time
 
 
 class FrameNotFound(KeyError):
@@ -39,19 +46,17 @@ class BadRanges(UserError, ValueError):
     """Exclusions that are not [first, last] frame pairs inside the run; one line for the user."""
 
 
+def _no_gate() -> None:
+    pass
+
+
 @dataclass
 class RunLog:
     key: tuple[int, int]  # size and mtime of driving_log.csv when it was read
-    frames: list[int]
-    images: dict[int, str]
-    body: bytes  # the JSON columns, ready to send
-    _gzipped: bytes | None = None
-
-    def gzipped(self) -> bytes:
-        """The body gzip-compressed (about a quarter of the size), made once per parse."""
-        if self._gzipped is None:
-            self._gzipped = gzip.compress(self.body, compresslevel=6, mtime=0)
-        return self._gzipped
+    frames: array  # the frame column
+    images: dict[int, str] | None  # None: each frame's image is images/<frame>.jpg, frames rising
+    gz: bytes  # the JSON columns, gzip-compressed
+    size: int  # the JSON columns' length uncompressed
 
     @property
     def first(self) -> int | None:
@@ -61,39 +66,86 @@ class RunLog:
     def last(self) -> int | None:
         return self.frames[-1] if self.frames else None
 
+    @property
+    def nbytes(self) -> int:
+        """About what it holds in memory (what the cache counts)."""
+        index = 0 if self.images is None else sum(100 + len(v) for v in self.images.values())
+        return len(self.gz) + self.frames.itemsize * len(self.frames) + index + 512
 
-_cache: OrderedDict[Path, RunLog] = OrderedDict()
-_cache_lock = threading.Lock()
-_meta_lock = threading.Lock()  # one read-modify-write of a run.json at a time
+    def image(self, frame: int) -> str | None:
+        """The frame's image path in the run folder; None when the log has no such frame."""
+        if self.images is not None:
+            return self.images.get(frame)
+        i = bisect.bisect_left(self.frames, frame)
+        return image_name(frame) if i < len(self.frames) and self.frames[i] == frame else None
+
+    def chunks(self, gzipped: bool) -> Iterator[bytes | memoryview]:
+        """The body in pieces of at most SEND_CHUNK: a slow client holds no more than that."""
+        if gzipped:
+            view = memoryview(self.gz)
+            for i in range(0, len(view), SEND_CHUNK):
+                yield view[i : i + SEND_CHUNK]
+            return
+        unzip = zlib.decompressobj(wbits=31)
+        pending = self.gz
+        while pending:
+            out = unzip.decompress(pending, SEND_CHUNK)
+            pending = unzip.unconsumed_tail
+            if out:
+                yield out
+        tail = unzip.flush()
+        if tail:
+            yield tail
 
 
-def run_log(data_dir: Path, run_id: str) -> RunLog:
-    """The run's log, parsed once per change of the file (RunNotFound for an unknown run)."""
-    p = run_path(data_dir, run_id)
-    log = p / "driving_log.csv"
-    st = log.stat()
-    key = (st.st_size, st.st_mtime_ns)
-    with _cache_lock:
-        hit = _cache.get(p)
-        if hit is not None and hit.key == key:
-            _cache.move_to_end(p)
-            return hit
-    parsed = _parse(p, log, key)
-    with _cache_lock:
-        _cache[p] = parsed
-        _cache.move_to_end(p)
-        while len(_cache) > _CACHED_RUNS:
-            _cache.popitem(last=False)
-    return parsed
+def log_key(run_dir: Path) -> tuple[int, int]:
+    """What says that driving_log.csv changed: its size and mtime."""
+    st = os.stat(run_dir / "driving_log.csv")
+    return st.st_size, st.st_mtime_ns
 
 
-def _parse(p: Path, log: Path, key: tuple[int, int]) -> RunLog:
+def _json_array(values: list, gate: Callable[[], None]) -> str:
+    parts = []
+    for i in range(0, len(values), SLICE):
+        gate()
+        parts.append(json.dumps(values[i : i + SLICE], separators=(",", ":"))[1:-1])
+    return "[" + ",".join(parts) + "]"
+
+
+def _compress(body: bytes, gate: Callable[[], None]) -> bytes:
+    z = zlib.compressobj(6, zlib.DEFLATED, 31)  # gzip framing, as Content-Encoding: gzip wants
+    out = []
+    step = SLICE * 256
+    for i in range(0, len(body), step):
+        gate()
+        out.append(z.compress(body[i : i + step]))
+    out.append(z.flush())
+    return b"".join(out)
+
+
+def build_log(run_dir: Path, gate: Callable[[], None] = _no_gate) -> RunLog:
+    """Parse a run's driving_log.csv into a RunLog, calling `gate()` between slices.
+
+    A log that cannot be parsed gives empty columns and `error` (the page shows why
+    instead of a blank view).
+    """
+    log = run_dir / "driving_log.csv"
+    key = log_key(run_dir)
     text = log.read_text(encoding="utf-8", errors="replace")
     try:
-        c = parse_columns(text, str(p))
-        error = None
-    except RunError as exc:  # the page shows why instead of a blank view
-        c, error = Columns([], [], [], [], [], [], None), str(exc)
+        c = parse_columns(text, str(run_dir), gate=gate)
+    except RunError as exc:
+        return unreadable_log(key, str(exc))
+    del text
+    return _as_log(key, c, None, gate)
+
+
+def unreadable_log(key: tuple[int, int], error: str) -> RunLog:
+    """The answer for a log that cannot be read: empty columns and `error`."""
+    return _as_log(key, Columns([], [], [], [], [], [], None), error, _no_gate)
+
+
+def _as_log(key: tuple[int, int], c: Columns, error: str | None, gate) -> RunLog:
     columns: dict = {
         "frame": c.frame,
         "timestamp": c.timestamp,
@@ -103,33 +155,30 @@ def _parse(p: Path, log: Path, key: tuple[int, int]) -> RunLog:
     }
     if c.predicted is not None and any(v is not None for v in c.predicted):
         columns["predicted"] = c.predicted
+    fields = [f"{json.dumps(k)}:{_json_array(v, gate)}" for k, v in columns.items()]
     if error:
-        columns["error"] = error
-    body = json.dumps(columns, separators=(",", ":")).encode()
-    return RunLog(key, c.frame, dict(zip(c.frame, c.image, strict=True)), body)
+        fields.append(f'"error":{json.dumps(error)}')
+    body = ("{" + ",".join(fields) + "}").encode()
+    gate()
+    frames = array("q", c.frame)
+    rising = all(map(int.__lt__, c.frame, c.frame[1:]))
+    standard = rising and all(map(str.__eq__, c.image, map(image_name, c.frame)))
+    images = None if standard else dict(zip(c.frame, c.image, strict=True))
+    return RunLog(key, frames, images, _compress(body, gate), len(body))
 
 
-def log_body(data_dir: Path, run_id: str, gzipped: bool) -> bytes:
-    """The log's JSON columns, gzip-compressed when asked (both kept until the file changes)."""
-    log = run_log(data_dir, run_id)
-    return log.gzipped() if gzipped else log.body
+_meta_lock = threading.Lock()  # one read-modify-write of a run.json at a time
 
 
-def frame_file(data_dir: Path, run_id: str, frame: int) -> Path:
-    """The JPEG of one frame; FrameNotFound outside the run."""
-    log = run_log(data_dir, run_id)
-    image = log.images.get(frame)
+def frame_jpeg(run_dir: Path, log: RunLog, frame: int) -> tuple[bytes, str]:
+    """One frame's JPEG and its entity tag, read at once (a frame is about 15 KB);
+    FrameNotFound outside the run or when its image is gone."""
+    image = log.image(frame)
     if image is None:
         raise FrameNotFound(frame)
-    path = run_path(data_dir, run_id) / image
+    path = run_dir / image
     if not path.is_file():
         raise FrameNotFound(frame)
-    return path
-
-
-def frame_jpeg(data_dir: Path, run_id: str, frame: int) -> tuple[bytes, str]:
-    """One frame's JPEG and its entity tag, read at once (a frame is about 15 KB)."""
-    path = frame_file(data_dir, run_id, frame)
     try:
         st = path.stat()
         data = path.read_bytes()
@@ -158,13 +207,12 @@ def check_ranges(raw, first: int | None, last: int | None) -> list[tuple[int, in
     return merge_ranges(raw)
 
 
-def set_excluded(data_dir: Path, run_id: str, raw) -> dict:
+def set_excluded(data_dir: Path, run_id: str, log: RunLog, raw) -> dict:
     """Validate and store a run's exclusions in run.json; returns them with the kept count.
 
-    The caller makes sure the run is not being recorded: the recorder rewrites run.json
-    when a run ends.
+    `log` is the run's parsed log. The caller makes sure the run is not being recorded:
+    the recorder rewrites run.json when a run ends.
     """
-    log = run_log(data_dir, run_id)
     ranges = check_ranges(raw, log.first, log.last)
     meta_path = run_path(data_dir, run_id) / "run.json"
     with _meta_lock:

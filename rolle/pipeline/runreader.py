@@ -12,7 +12,7 @@ import itertools
 import json
 import math
 import zipfile
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -175,14 +175,41 @@ def _columns(lines: list[str], width: int) -> list:
     return [fields[k::width] for k in range(width)]
 
 
-def parse_columns(text: str, source: str) -> Columns:
+SLICE_LINES = 4096  # rows parsed between two calls of a caller's `gate` (a few ms of work)
+
+
+def parse_columns(
+    text: str, source: str, gate: Callable[[], None] | None = None, slice_lines: int = SLICE_LINES
+) -> Columns:
     """Parse driving_log.csv (either header) column by column, with every row's checks.
 
     A last line cut off by a crash is dropped; any other bad row is a RunError naming its
     line. The checks run over whole columns (a 20,000-frame log in a few tens of
     milliseconds); only when one fails are the rows walked one by one to name the line.
+    With a `gate`, the rows are parsed `slice_lines` at a time and `gate()` is called
+    before each slice: the caller's place to pause, or to stop by raising.
     """
     header, lines = _header_and_lines(text, source)
+    if gate is None or '"' in text:  # a quoted field may span lines: never cut between them
+        slice_lines = max(1, len(lines))
+    parts = []
+    for start in range(0, max(1, len(lines)), slice_lines):
+        if gate is not None:
+            gate()
+        parts.append(_parse_slice(header, lines[start : start + slice_lines], start, source))
+    if len(parts) == 1:
+        return parts[0]
+    chain = itertools.chain.from_iterable
+    names = ("frame", "timestamp", "image", "steering", "throttle", "mode")
+    joined = {n: list(chain(getattr(p, n) for p in parts)) for n in names}
+    six_columns = parts[0].predicted is None
+    return Columns(
+        **joined, predicted=None if six_columns else list(chain(p.predicted for p in parts))
+    )
+
+
+def _parse_slice(header: list[str], lines: list[str], first: int, source: str) -> Columns:
+    """Rows `first`.. of the log's body (0: the line after the header)."""
     width = len(header)
     try:
         cols = _columns(lines, width)
@@ -207,26 +234,27 @@ def parse_columns(text: str, source: str) -> Columns:
         if any(i.startswith("/") or (".." in i and ".." in i.split("/")) for i in images):
             raise _Slow
     except (_Slow, ValueError):
-        _check_rows(header, list(csv.reader(lines)), source)  # raises, naming the line
+        # raises, naming the line
+        _check_rows(header, list(csv.reader(lines)), source, first_line=first + 2)
         raise AssertionError("a column check failed that no row check explains") from None
     return Columns(frame, ts, images, steering, throttle, list(cols[5]), predicted)
 
 
-def parse_log(text: str, source: str) -> list[Sample]:
+def parse_log(text: str, source: str, gate: Callable[[], None] | None = None) -> list[Sample]:
     """Parse driving_log.csv (either header) into samples; see parse_columns."""
-    c = parse_columns(text, source)
+    c = parse_columns(text, source, gate)
     predicted = c.predicted if c.predicted is not None else itertools.repeat(None)
     return list(
         map(Sample, c.frame, c.timestamp, c.image, c.steering, c.throttle, c.mode, predicted)
     )
 
 
-def _check_rows(header: list[str], rows: list[list[str]], source: str) -> None:
+def _check_rows(header: list[str], rows: list[list[str]], source: str, first_line: int = 2) -> None:
     """Row by row, the first bad row as a RunError with its line number."""
     width = len(header)
     has_predicted = width == len(CSV_HEADER)
     isfinite = math.isfinite
-    for lineno, row in enumerate(rows, start=2):
+    for lineno, row in enumerate(rows, start=first_line):
         if not row:
             continue
         if len(row) != width:
@@ -264,13 +292,17 @@ def _check_rows(header: list[str], rows: list[list[str]], source: str) -> None:
             )
 
 
-def open_run(path: str | Path, check_images: bool = True) -> Run:
-    """Open a run folder or a run zip; checks that every row's image exists."""
+def open_run(
+    path: str | Path, check_images: bool = True, gate: Callable[[], None] | None = None
+) -> Run:
+    """Open a run folder or a run zip; checks that every row's image exists.
+
+    `gate` is called between slices of the log's parse (see parse_columns)."""
     p = Path(path)
     if p.is_dir():
-        run = _open_folder(p)
+        run = _open_folder(p, gate)
     elif p.is_file():
-        run = _open_zip(p)
+        run = _open_zip(p, gate)
     else:
         raise RunError(f"{p}: no such run folder or zip")
     if not run.samples:
@@ -296,7 +328,7 @@ def _read_meta(text: str | None, source: str) -> dict:
     return meta
 
 
-def _open_folder(root: Path) -> Run:
+def _open_folder(root: Path, gate: Callable[[], None] | None = None) -> Run:
     log = root / "driving_log.csv"
     if not log.is_file():
         raise RunError(f"{root}: not a run folder (no driving_log.csv)")
@@ -304,13 +336,13 @@ def _open_folder(root: Path) -> Run:
     meta = _read_meta(
         meta_path.read_text(encoding="utf-8") if meta_path.is_file() else None, str(root)
     )
-    samples = parse_log(log.read_text(encoding="utf-8", errors="replace"), str(root))
+    samples = parse_log(log.read_text(encoding="utf-8", errors="replace"), str(root), gate)
     return Run(
         id=str(meta.get("id", root.name)), source=str(root), meta=meta, samples=samples, _root=root
     )
 
 
-def _open_zip(p: Path) -> Run:
+def _open_zip(p: Path, gate: Callable[[], None] | None = None) -> Run:
     try:
         zf = zipfile.ZipFile(p)
         names = set(zf.namelist())
@@ -330,7 +362,7 @@ def _open_zip(p: Path) -> Run:
         zf.close()
         raise RunError(f"{p}: corrupt zip ({exc})") from None
     meta = _read_meta(meta_text, str(p))
-    samples = parse_log(log_text, str(p))
+    samples = parse_log(log_text, str(p), gate)
     run_id = str(meta.get("id", prefix.rstrip("/") or p.stem))
     return Run(
         id=run_id, source=str(p), meta=meta, samples=samples, _zip=zf, _prefix=prefix, _names=names

@@ -135,14 +135,14 @@ def list_runs(data_dir: Path, busy=lambda run_id: False) -> list[dict]:
     return out
 
 
-def details(data_dir: Path, run_id: str, active: bool = False) -> dict:
+def details(data_dir: Path, run_id: str, active: bool = False, gate=None) -> dict:
+    """GET /api/runs/{id}; `gate` is called between slices of the log's parse."""
     p = run_path(data_dir, run_id)
     info = summary(p, active)
     try:
-        run = open_run(p, check_images=False)
+        run = open_run(p, check_images=False, gate=gate)
     except RunError as exc:
-        info.update(meta=_read_meta(p), histogram=steering_histogram([]), error=str(exc))
-        return info
+        return unreadable_details(p, info, str(exc))
     with run:
         try:
             ranges = run.excluded
@@ -170,6 +170,12 @@ def details(data_dir: Path, run_id: str, active: bool = False) -> dict:
             steering_mean=round(sum(steer) / len(steer), 4) if kept else None,
             throttle_mean=round(sum(throttle) / len(throttle), 4) if kept else None,
         )
+    return info
+
+
+def unreadable_details(p: Path, info: dict, error: str) -> dict:
+    """The details of a run whose log cannot be read: its summary `info`, and why."""
+    info.update(meta=_read_meta(p), histogram=steering_histogram([]), error=error)
     return info
 
 
