@@ -54,6 +54,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from control_latency import percentile, start_daemon_thread  # noqa: E402
+from hostile_http import ATTACKS as HTTP_ATTACKS  # noqa: E402  (logreaders, chunked, deepjson)
+from hostile_http import add_arguments as http_arguments  # noqa: E402
 from serve import TOKEN  # noqa: E402
 
 from rolle.config import Config  # noqa: E402
@@ -379,7 +381,10 @@ def main() -> None:
     ap.add_argument("--messages", type=int, default=1000, help="drive messages (default 1000)")
     ap.add_argument("--stops", type=int, default=50, help="Stops per scenario (default 50)")
     ap.add_argument("--kills", type=int, default=5, help="SIGKILLs to time (default 5)")
-    ap.add_argument("--only", choices=[*SCENARIOS, "kill"], help="one scenario (default: all)")
+    ap.add_argument(
+        "--only", choices=[*SCENARIOS, "kill", *HTTP_ATTACKS], help="one scenario (default: all)"
+    )
+    http_arguments(ap)
     ap.add_argument(
         "--nofile",
         type=int,
@@ -399,8 +404,11 @@ def main() -> None:
         return
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(args.nofile, hard), hard))
-    names = [args.only] if args.only else [*SCENARIOS, "kill"]
+    names = [args.only] if args.only else [*SCENARIOS, "kill", *HTTP_ATTACKS]
     for name in names:
+        if name in HTTP_ATTACKS:
+            print(json.dumps(HTTP_ATTACKS[name](args)), flush=True)
+            continue
         row = kill_to_neutral(args.kills) if name == "kill" else scenario(name, args)
         print(json.dumps({"scenario": name, **row} if name == "kill" else row), flush=True)
 

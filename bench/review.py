@@ -5,7 +5,8 @@ daemon (simulator camera, FakeBus) in a thread of this process:
 
 1. `GET /api/runs/{id}/log` and then the first frame, cold (the log's file touched first,
    so it is parsed again) and warm (parsed already), with and without gzip: medians; and
-   the server's own work for a cold log (parse, JSON, gzip), wall and CPU time.
+   the reader's own work for a cold log (parse, JSON, gzip, as rolle.readers' child
+   does it without its CPU share), wall and CPU time, and the plain body unzipped.
 2. Scrubbing in the page (headless Chromium): the run view's slider moved across the whole
    run in --scrub-seconds, one step per display frame; frames the page drew per second
    while it moved (nearest cached frames included), and how many were the exact frame.
@@ -15,7 +16,8 @@ daemon (simulator camera, FakeBus) in a thread of this process:
    second, and frames per second of the process's own CPU time (what free cores give).
 4. The car's control latency (websocket drive -> PCA9685 write, as bench/control_latency.py
    measures it, 4 viewers in another process) in manual mode, without and with a score job
-   running in the daemon.
+   running in the daemon, and with six clients (another process) reading the run's log
+   over and over (bench/hostile_http.py's readers).
 
     python bench/review.py [--frames 20000] [--score-frames 2000] [--messages 2000] [--no-browser]
 """
@@ -116,25 +118,28 @@ async def log_and_frame(url: str, run_dir: Path, repeats: int) -> dict:
     return out
 
 
-def log_work(data_dir: Path, run_dir: Path, repeats: int) -> dict:
-    """The server's own work for a cold log request, in this thread: wall and CPU time."""
+def log_work(run_dir: Path, repeats: int) -> dict:
+    """The reader's own work for a cold log, in this thread: wall and CPU time."""
     from rolle.pipeline import review
 
-    out = {}
-    for gz in (False, True):
+    def timed(work) -> dict:
         wall, cpu = [], []
         for _ in range(repeats):
-            os.utime(run_dir / "driving_log.csv")
             t0, c0 = time.perf_counter(), time.thread_time()
-            review.log_body(data_dir, RUN_ID, gz)
+            work()
             wall.append((time.perf_counter() - t0) * 1000)
             cpu.append((time.thread_time() - c0) * 1000)
-        key = "gzip" if gz else "identity"
-        out[key] = {
+        return {
             "wall_ms": round(statistics.median(wall), 1),
             "cpu_ms": round(statistics.median(cpu), 1),
         }
-    return out
+
+    log = review.build_log(run_dir)
+    return {
+        "parse_json_gzip": timed(lambda: review.build_log(run_dir)),
+        "identity_unzip": timed(lambda: sum(len(c) for c in log.chunks(False))),
+        "log_mb_in_cache": round(log.nbytes / 2**20, 2),
+    }
 
 
 # -- 2. scrubbing in the page --
@@ -291,7 +296,7 @@ def main() -> None:
             f"made a {args.frames}-frame run in {time.perf_counter() - t0:.1f} s", file=sys.stderr
         )
 
-        results["log_work_cold"] = log_work(data, run_dir, args.repeats)
+        results["log_work_cold"] = log_work(run_dir, args.repeats)
         print(json.dumps({"log_work_cold": results["log_work_cold"]}), file=sys.stderr)
         if not args.skip_scoring:
             results["scoring"] = scoring_fps(run_dir, args.score_frames)
@@ -339,6 +344,16 @@ def main() -> None:
             results["score_job"] = {k: state.get(k) for k in ("state", "error")} | {
                 "frames": (state.get("result") or {}).get("frames"),
             }
+            from hostile_http import READERS, Load
+
+            with Load("readers", url, READERS) as readers:
+                time.sleep(2.0)
+                lat = latency_with_viewers(daemon, url, args.messages)
+            results["latency_manual_while_6_read_logs"] = summary(lat) | {
+                "readers": readers.result,
+            }
+            print(json.dumps({"readers": results["latency_manual_while_6_read_logs"]}),
+                  file=sys.stderr)  # fmt: skip
         finally:
             loop.call_soon_threadsafe(daemon.request_stop)
             thread.join(15)

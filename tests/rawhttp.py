@@ -62,9 +62,9 @@ async def send_body(
     framing = {"Transfer-Encoding": "chunked"} if chunked else {"Content-Length": str(total)}
     all_headers = {"Content-Type": "application/json", **framing, **(headers or {})}
     sent, before, refused = 0, None, False
+    answer = asyncio.ensure_future(_response(reader))
     try:
         writer.write(_head(method, path, all_headers))
-        answer = asyncio.ensure_future(_response(reader))
         async with asyncio.timeout(timeout):
             while sent < total and (keep_sending or not answer.done()):
                 if answer.done() and before is None:
@@ -85,6 +85,8 @@ async def send_body(
             status, body = await answer
         return Answer(status, body, sent if before is None else before, sent, refused)
     finally:
+        if not answer.done():  # cut short (a timeout, a cancel): nobody waits for it
+            answer.cancel()
         writer.close()
         with contextlib.suppress(ConnectionError, OSError):
             await writer.wait_closed()
