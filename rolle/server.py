@@ -162,13 +162,14 @@ def _foreign(request: web.Request) -> bool:
 async def access(request: web.Request, handler):
     path = request.path
     authorised = _authorised(request)
-    guard = request.app.get(GUARD)
-    if authorised and guard is not None and request.transport is not None:
-        guard.trust(request.transport)  # never evicted or timed out as a stranger
     if request.method in UNSAFE_METHODS and _foreign(request):
+        # Refused before the connection is trusted: a foreign page's cookie earns it nothing.
         return _error(
             "forbidden_origin", "refused: this request came from a page that is not this car's", 403
         )
+    guard = request.app.get(GUARD)
+    if authorised and guard is not None and request.transport is not None:
+        guard.trust(request.transport)  # never evicted or timed out as a stranger
     if (path.startswith("/api/") or path == "/ws") and not authorised:
         return _error("unauthorized", "missing or wrong token", 401)
     return await handler(request)

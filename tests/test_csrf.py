@@ -13,6 +13,7 @@ import pytest
 from browser_helpers import tiny_model
 from conftest import TOKEN
 
+from rolle import server
 from rolle.pipeline.runwriter import RunWriter
 
 
@@ -137,3 +138,17 @@ async def test_a_cookie_is_still_only_a_cookie_beside_an_empty_token_or_another_
     assert uploaded(d) == []
     async with d.session.get(f"{d.url}/api/status", params=params, headers=headers) as r:
         assert r.status == 200  # reading still works with the cookie alone
+
+
+async def test_a_refused_cookie_request_earns_its_connection_no_trust(daemon, model):
+    """The guard below HTTP never evicts a trusted connection: a foreign page's cookie
+    must not make its connections so."""
+    d = daemon
+    guard = d.daemon.web_app[server.GUARD]
+    before = guard.counts["trusted"]
+    async with aiohttp.ClientSession(cookies={server.COOKIE: TOKEN}) as s:  # a new connection
+        async with s.post(
+            f"{d.url}/api/models", data=form(model), headers={"Origin": other_port(d)}
+        ) as r:
+            assert r.status == 403
+    assert guard.counts["trusted"] == before
