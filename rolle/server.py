@@ -441,8 +441,9 @@ async def run_log(request: web.Request) -> web.StreamResponse:
     resp.content_length = len(log.gz) if gz else log.size
     try:
         await resp.prepare(request)
-        for chunk in log.chunks(gz):  # a slow client holds one piece, not the whole body
-            await resp.write(chunk)
+        if request.method != "HEAD":  # HEAD: the headers alone, Content-Length included
+            for chunk in log.chunks(gz):  # a slow client holds one piece, not the whole body
+                await resp.write(chunk)
         await resp.write_eof()
     except ConnectionError:  # the client left
         pass

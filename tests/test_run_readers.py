@@ -98,6 +98,9 @@ async def test_the_log_answer_keeps_its_format_gzip_or_not(daemon):
     assert set(cols) == {"frame", "timestamp", "steering", "throttle", "mode"}
     rows = (run_dir / "driving_log.csv").read_text().splitlines()[1:]
     assert cols["steering"] == [float(r.split(",")[3]) for r in rows]
+    async with daemon.session.head(daemon.url + "/api/runs/road/log", headers=daemon.headers) as r:
+        assert r.status == 200 and int(r.headers["Content-Length"]) == int(zh["Content-Length"])
+    assert (await get(daemon, "/api/runs/road/log"))[0] == 200  # the connection still works
 
 
 async def test_a_log_is_not_parsed_while_the_car_drives_autonomously(daemon):
