@@ -266,6 +266,8 @@ async def _auto_main(url: str, seconds: float) -> None:
     inference, failsafes, restarts = [], {}, 0
     async with aiohttp.ClientSession() as s:
         ws = await s.ws_connect(f"{url}/ws", headers=BEARER)
+        # The last pilot's leaving latched the throttle: centre it, then hand over.
+        await ws.send_json({"type": "drive", "steering": 0.0, "throttle": 0.0})
         await ws.send_json({"type": "mode", "mode": "autonomous"})
         loop = asyncio.get_running_loop()
         end = loop.time() + seconds
