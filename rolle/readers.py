@@ -16,7 +16,8 @@ hold the interpreter's lock against the drive loop. So it runs here instead:
   with `ReaderPaused` (HTTP 503 with `Retry-After`); what is cached is still answered;
 - with the results kept in the daemon within `cache_bytes` (least recently used out
   first), so a log is parsed once per change of its file, and with at most MAX_QUEUED
-  different requests waiting for the child (`ReaderBusy` beyond that).
+  different requests waiting for the child (`ReaderBusy` beyond that);
+- and what the server sends of them held to SEND_BYTES_PER_S in all (`sending`).
 
 A child that dies (a crash, the OOM killer) fails what it was doing with ReaderFailed
 and the next request starts a fresh one. An idle child is ended after IDLE_EXIT_S.
@@ -36,7 +37,7 @@ import signal
 import sys
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Hashable
+from collections.abc import Awaitable, Callable, Hashable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +51,13 @@ BURST_S = 1.0  # CPU the child may use at once after a rest, before its share ho
 IDLE_EXIT_S = 120.0  # an idle child gives its memory back
 PAUSE_POLL_S = 0.1  # how often the car's mode is looked at while there is a child
 RETRY_AFTER_S = 5  # what a refused client is told to wait
+# Log bodies go out at this rate in all, however many read them: on loopback, six
+# clients reading cached logs as fast as they come took 250 MB/s and a quarter of a
+# core from the daemon (at 8 MB/s, 0.06 of a core). A phone on the car's Wi-Fi gets a
+# few MB/s anyway, and after a rest the burst sends one long run's log (a 60,000-frame
+# run: 0.6 MB) at once.
+SEND_BYTES_PER_S = 4 << 20
+SEND_BURST = 1 << 20
 _HEAD = 8  # a message's length, big-endian, before its pickle
 
 
@@ -105,6 +113,33 @@ class ByteCache:
         return len(self._items)
 
 
+class SendRate:
+    """Bytes a second shared by every sender: a token bucket for one event loop.
+
+    `take(n)` returns once `n` bytes may go (at once while the bucket holds them)."""
+
+    def __init__(
+        self,
+        rate: float,
+        burst: float,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], Awaitable] = asyncio.sleep,
+    ) -> None:
+        self.rate, self.burst, self.clock, self.sleep = rate, burst, clock, sleep
+        self.tokens = burst
+        self.mark = clock()
+
+    async def take(self, n: int) -> None:
+        while True:
+            now = self.clock()
+            self.tokens = min(self.burst, self.tokens + (now - self.mark) * self.rate)
+            self.mark = now
+            if self.tokens >= min(n, self.burst):  # a piece bigger than the burst: when full
+                self.tokens -= n
+                return
+            await self.sleep((min(n, self.burst) - self.tokens) / self.rate)
+
+
 def _details_key(run_dir: Path, active: bool) -> tuple:
     from rolle.pipeline.review import log_key
 
@@ -124,6 +159,7 @@ class RunReader:
         self.limits = limits
         self.may_run = may_run
         self.cache = ByteCache(limits.cache_bytes)
+        self.sending = SendRate(SEND_BYTES_PER_S, SEND_BURST)  # for the server's log bodies
         self._proc: asyncio.subprocess.Process | None = None
         self._starting: asyncio.Future | None = None
         self._pending: dict[int, asyncio.Future] = {}  # by request id, in the child

@@ -442,7 +442,9 @@ async def run_log(request: web.Request) -> web.StreamResponse:
     try:
         await resp.prepare(request)
         if request.method != "HEAD":  # HEAD: the headers alone, Content-Length included
+            rate = request.app[READER].sending
             for chunk in log.chunks(gz):  # a slow client holds one piece, not the whole body
+                await rate.take(len(chunk))
                 await resp.write(chunk)
         await resp.write_eof()
     except ConnectionError:  # the client left

@@ -269,3 +269,31 @@ def test_one_request_may_not_use_more_than_its_cpu_limit():
     gate.start()
     with pytest.raises(TimeoutError):
         gate()
+
+
+async def test_log_bodies_go_out_at_the_send_rate_in_all_after_a_burst():
+    from rolle.readers import SendRate
+
+    t = [0.0]
+
+    async def sleep(s):
+        t[0] += s
+
+    rate = SendRate(1000.0, burst=500.0, clock=lambda: t[0], sleep=sleep)
+    await rate.take(400)  # within the burst: at once
+    assert t[0] == 0.0
+    for _ in range(10):  # then 1,000 bytes a second, whoever takes them
+        await rate.take(100)
+    assert t[0] == pytest.approx(0.9)
+    await rate.take(5000)  # a piece larger than the burst goes once the bucket is full
+    assert t[0] == pytest.approx(0.9 + 0.5)
+
+
+async def test_a_slow_log_body_arrives_whole(daemon):
+    """Sent at the shared rate, in pieces: the answer is the same bytes."""
+    long_log(daemon.daemon.data_dir, "long", 30_000)
+    status, headers, body = await get(
+        daemon, "/api/runs/long/log", **{"Accept-Encoding": "identity"}
+    )
+    assert status == 200 and int(headers["Content-Length"]) == len(body)
+    assert json.loads(body)["frame"] == list(range(30_000))
