@@ -73,6 +73,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import hostile_pilots  # noqa: E402  (the MQTT and serial Pilot attacks)
 from control_latency import percentile, start_daemon_thread  # noqa: E402
+from hostile_http import ATTACKS as HTTP_ATTACKS  # noqa: E402  (logreaders, chunked, deepjson)
+from hostile_http import add_arguments as http_arguments  # noqa: E402
 from serve import TOKEN  # noqa: E402
 
 from rolle.config import Config  # noqa: E402
@@ -660,9 +662,11 @@ def main() -> None:
     )
     ap.add_argument(
         "--only",
-        choices=[*SCENARIOS, "kill", "neutral", *MODEL_ATTACKS, *hostile_pilots.ATTACKS],
+        choices=[*SCENARIOS, "kill", "neutral", *MODEL_ATTACKS, *hostile_pilots.ATTACKS,
+                 *HTTP_ATTACKS],
         help="one scenario (default: all)",
-    )
+    )  # fmt: skip
+    http_arguments(ap)
     ap.add_argument(
         "--nofile",
         type=int,
@@ -683,7 +687,9 @@ def main() -> None:
         return
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(args.nofile, hard), hard))
-    everything = [*SCENARIOS, "kill", "neutral", *MODEL_ATTACKS, *hostile_pilots.ATTACKS]
+    everything = [
+        *SCENARIOS, "kill", "neutral", *MODEL_ATTACKS, *hostile_pilots.ATTACKS, *HTTP_ATTACKS
+    ]  # fmt: skip
     names = [args.only] if args.only else everything
     for name in names:
         if name == "neutral":
@@ -695,6 +701,9 @@ def main() -> None:
             continue
         if name in hostile_pilots.ATTACKS:
             print(json.dumps({"scenario": name, **hostile_pilots.ATTACKS[name](args)}), flush=True)
+            continue
+        if name in HTTP_ATTACKS:
+            print(json.dumps(HTTP_ATTACKS[name](args)), flush=True)
             continue
         row = kill_to_neutral(args.kills) if name == "kill" else scenario(name, args)
         print(json.dumps({"scenario": name, **row} if name == "kill" else row), flush=True)

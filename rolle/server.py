@@ -18,9 +18,11 @@ import logging
 import math
 import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 from urllib.parse import urlsplit
 
 from aiohttp import WSMsgType, web
+from aiohttp.http_exceptions import HttpProcessingError
 
 from rolle.car import Car, Refused, Session, codes, command_value
 from rolle.errors import UserError
@@ -28,6 +30,14 @@ from rolle.jobs import JobBusy, Jobs
 from rolle.modelstore import MAX_MODEL_BYTES, ModelNotFound
 from rolle.netguard import NetGuard
 from rolle.pipeline import review, scoring
+from rolle.readers import (
+    RETRY_AFTER_S,
+    ReaderBusy,
+    ReaderFailed,
+    ReaderLimits,
+    ReaderPaused,
+    RunReader,
+)
 from rolle.resources import static_dir
 
 log = logging.getLogger("rolle.server")
@@ -38,6 +48,12 @@ MAX_CONTROL_BYTES = 4096  # a control message is tiny; anything bigger is refuse
 MAX_WS_BYTES = 4 * MAX_CONTROL_BYTES  # beyond this aiohttp closes the socket (1009)
 MAX_JSON_DEPTH = 32  # a control message is at most three levels deep (calibrate)
 UPLOAD_IDLE_S = 10.0  # an upload whose body stops arriving for this long is abandoned
+MAX_REVIEW_BODY = 1024 * 1024  # a list of frame ranges; far below a model upload
+MAX_UPLOAD_BODY = MAX_MODEL_BYTES + 1024 * 1024  # the model and its multipart framing
+# After refusing a body, this much more of it (at most) is read and dropped before the
+# connection is closed, so that the answer reaches the client ahead of the close.
+LINGER_BYTES = 1024 * 1024
+LINGER_S = 1.0
 OUTBOX = 256
 # Frames a second shared out among the watchers (every client but the pilot's): up to 37
 # watchers each get every frame at 32 fps; 200 get about 6 fps each, so a crowd cannot
@@ -98,15 +114,23 @@ def _refused(exc: Refused) -> web.Response:
 # -- access --
 
 
-def _token_of(request: web.Request) -> str | None:
+def _credential(request: web.Request) -> tuple[str | None, str | None]:
+    """The token the request carries and where: "bearer", "query", "cookie" (or None).
+
+    An empty `?token=` or an Authorization header other than Bearer is no token: the
+    cookie, if any, is what authenticates such a request."""
     auth = request.headers.get("Authorization", "")
     if auth.startswith("Bearer "):
-        return auth[7:].strip()
-    return request.query.get("token") or request.cookies.get(COOKIE)
+        return auth[7:].strip(), "bearer"
+    if request.query.get("token"):
+        return request.query["token"], "query"
+    if COOKIE in request.cookies:
+        return request.cookies[COOKIE], "cookie"
+    return None, None
 
 
 def _authorised(request: web.Request) -> bool:
-    given = _token_of(request)
+    given, _where = _credential(request)
     want = request.app[SITE].token
     return given is not None and hmac.compare_digest(given.encode(), want.encode())
 
@@ -134,24 +158,103 @@ def _foreign(request: web.Request) -> bool:
     site = request.headers.get("Sec-Fetch-Site")
     if site is not None:
         return site not in ("same-origin", "none")
-    by_cookie_only = not request.headers.get("Authorization") and "token" not in request.query
-    return by_cookie_only and COOKIE in request.cookies
+    return _credential(request)[1] == "cookie"
 
 
 @web.middleware
 async def access(request: web.Request, handler):
     path = request.path
     authorised = _authorised(request)
-    guard = request.app.get(GUARD)
-    if authorised and guard is not None and request.transport is not None:
-        guard.trust(request.transport)  # never evicted or timed out as a stranger
     if request.method in UNSAFE_METHODS and _foreign(request):
+        # Refused before the connection is trusted: a foreign page's cookie earns it nothing.
         return _error(
             "forbidden_origin", "refused: this request came from a page that is not this car's", 403
         )
+    guard = request.app.get(GUARD)
+    if authorised and guard is not None and request.transport is not None:
+        guard.trust(request.transport)  # never evicted or timed out as a stranger
     if (path.startswith("/api/") or path == "/ws") and not authorised:
         return _error("unauthorized", "missing or wrong token", 401)
     return await handler(request)
+
+
+# -- bodies --
+# Every body is bounded while it streams, whether it comes with a Content-Length or
+# chunked: a declared length over the route's limit is refused before a byte is read,
+# and a reader stops at the limit. A body left unread (refused, or sent where none is
+# wanted) is never drained for long: the answer goes out, then the connection closes.
+
+BODY_LIMITS = {  # (method, route): the largest body it takes; any other: MAX_CONTROL_BYTES
+    ("PUT", "/api/runs/{id}/excluded"): MAX_REVIEW_BODY,
+    ("POST", "/api/runs/{id}/score"): MAX_REVIEW_BODY,
+    ("POST", "/api/models"): MAX_UPLOAD_BODY,
+}
+
+
+def _body_limit(request: web.Request) -> int:
+    route = request.match_info.route.resource
+    name = route.canonical if route is not None else ""
+    return BODY_LIMITS.get((request.method, name), MAX_CONTROL_BYTES)
+
+
+def _too_large(limit: int) -> web.Response:
+    return _error("too_large", f"the body is larger than {limit} bytes", 413)
+
+
+@web.middleware
+async def bodies(request: web.Request, handler):
+    limit = _body_limit(request)
+    if (request.content_length or 0) > limit:
+        resp = _too_large(limit)
+    else:
+        resp = await handler(request)
+    if not request.content.at_eof() and not isinstance(resp, web.WebSocketResponse):
+        await _hang_up(request, resp)
+    return resp
+
+
+async def _hang_up(request: web.Request, resp: web.StreamResponse) -> None:
+    """Send the answer, read and drop at most LINGER_BYTES more within LINGER_S (a close
+    with unread data resets the connection, and the client could lose the answer), and
+    close the connection."""
+    resp.force_close()
+    try:
+        if not resp.prepared:
+            await resp.prepare(request)
+        await resp.write_eof()
+        dropped = 0
+        async with asyncio.timeout(LINGER_S):
+            while dropped < LINGER_BYTES and not request.content.at_eof():
+                chunk = await request.content.read(LINGER_BYTES - dropped)
+                if not chunk:
+                    break
+                dropped += len(chunk)
+    except (TimeoutError, ConnectionError, HttpProcessingError):
+        pass
+    if request.protocol is not None:
+        request.protocol.force_close()
+
+
+async def _body(request: web.Request, limit: int) -> bytes:
+    """The request's body as it streams in: 413 once it passes `limit` (nothing more is
+    read), 408 when it stops arriving for UPLOAD_IDLE_S."""
+    parts, size = [], 0
+    try:
+        while True:
+            async with asyncio.timeout(UPLOAD_IDLE_S):
+                chunk = await request.content.read(min(64 * 1024, limit + 1 - size))
+            if not chunk:
+                return b"".join(parts)
+            size += len(chunk)
+            if size > limit:
+                raise _Refusal(413, "too_large", f"the body is larger than {limit} bytes")
+            parts.append(chunk)
+    except TimeoutError:
+        raise _Refusal(
+            408, codes.BAD_MESSAGE, f"the body stopped arriving for {UPLOAD_IDLE_S:g} s"
+        ) from None
+    except HttpProcessingError as exc:  # a broken chunked encoding, say
+        raise _Refusal(400, codes.BAD_MESSAGE, f"unreadable body: {exc.message}") from None
 
 
 # -- pages --
@@ -205,10 +308,19 @@ async def runs_list(request: web.Request) -> web.Response:
 
 
 async def run_details(request: web.Request) -> web.Response:
+    car = _car(request)
+    run_id = request.match_info["id"]
     try:
-        return web.json_response(await _car(request).runs.details(request.match_info["id"]))
+        run_dir = car.runs.path(run_id)
+        reader = request.app[READER]
+        body = await _read(
+            reader.details(car.runs.data_dir, run_id, run_dir, car.runs.busy(run_id))
+        )
     except Refused as exc:
         return _refused(exc)
+    except _Refusal as refusal:
+        return refusal.response
+    return web.Response(body=body, content_type="application/json")
 
 
 async def run_zip(request: web.Request) -> web.StreamResponse:
@@ -253,7 +365,7 @@ async def run_delete(request: web.Request) -> web.Response:
 # rolle.jobs in a thread, answer. Errors are {"error": text, "code": code}.
 
 JOBS: web.AppKey[Jobs] = web.AppKey("jobs")
-MAX_REVIEW_BODY = 1024 * 1024  # a list of frame ranges; far below a model upload
+READER: web.AppKey[RunReader] = web.AppKey("reader", RunReader)
 FRAME_CACHE = "private, max-age=86400"  # a recorded frame never changes
 
 
@@ -262,9 +374,10 @@ def _fail(status: int, code: str, text: str) -> web.Response:
 
 
 class _Refusal(Exception):
-    def __init__(self, status: int, code: str, text: str) -> None:
+    def __init__(self, status: int, code: str, text: str, headers: dict | None = None) -> None:
         super().__init__(text)
         self.response = _fail(status, code, text)
+        self.response.headers.update(headers or {})
 
 
 def _review_run(request: web.Request) -> str:
@@ -277,18 +390,38 @@ def _review_run(request: web.Request) -> str:
 
 
 async def _json_object(request: web.Request) -> dict:
-    if (request.content_length or 0) > MAX_REVIEW_BODY:
-        raise _Refusal(413, "too_large", f"the body is larger than {MAX_REVIEW_BODY} bytes")
-    raw = await request.read()
-    if len(raw) > MAX_REVIEW_BODY:
-        raise _Refusal(413, "too_large", f"the body is larger than {MAX_REVIEW_BODY} bytes")
+    raw = await _body(request, MAX_REVIEW_BODY)
     try:
-        body = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise _Refusal(400, "bad_message", f"not valid JSON: {exc}") from None
+        body = _decode(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise _Refusal(400, codes.BAD_MESSAGE, f"not valid JSON: {exc}") from None
+    except Refused as exc:
+        raise _Refusal(400, exc.code, exc.text) from None
     if not isinstance(body, dict):
-        raise _Refusal(400, "bad_message", "the body must be a JSON object")
+        raise _Refusal(400, codes.BAD_MESSAGE, "the body must be a JSON object")
     return body
+
+
+async def _read(work):
+    """The run reader's answer; its refusals as HTTP ones (503 comes with Retry-After)."""
+    later = {"Retry-After": str(RETRY_AFTER_S)}
+    try:
+        return await work
+    except FileNotFoundError:  # the run was deleted meanwhile
+        raise _Refusal(404, codes.NOT_FOUND, "no such run") from None
+    except ReaderPaused:
+        text = "the car is driving autonomously: runs are read once it is back in manual mode"
+        raise _Refusal(503, codes.BUSY, text, later) from None
+    except ReaderBusy:
+        raise _Refusal(503, codes.BUSY, "many runs are being read; try again", later) from None
+    except ReaderFailed as exc:
+        raise _Refusal(503, codes.BUSY, str(exc), later) from None
+
+
+async def _run_log(request: web.Request) -> tuple[Path, review.RunLog]:
+    """The folder of the request's run and its parsed log."""
+    run_dir = _car(request).runs.path(_review_run(request))
+    return run_dir, await _read(request.app[READER].log(run_dir))
 
 
 def _refusals(handler):
@@ -302,30 +435,38 @@ def _refusals(handler):
 
 
 @_refusals
-async def run_log(request: web.Request) -> web.Response:
-    car = _car(request)
-    run_id = _review_run(request)
+async def run_log(request: web.Request) -> web.StreamResponse:
+    _run_dir, log = await _run_log(request)
     # Gzip (a quarter of the size, for a phone on the car's Wi-Fi) is made once per change.
     gz = "gzip" in request.headers.get("Accept-Encoding", "")
-    body = await asyncio.to_thread(review.log_body, car.runs.data_dir, run_id, gz)
     headers = {"Vary": "Accept-Encoding", **({"Content-Encoding": "gzip"} if gz else {})}
-    return web.Response(body=body, content_type="application/json", headers=headers)
+    resp = web.StreamResponse(headers={"Content-Type": "application/json", **headers})
+    resp.content_length = len(log.gz) if gz else log.size
+    try:
+        await resp.prepare(request)
+        if request.method != "HEAD":  # HEAD: the headers alone, Content-Length included
+            rate = request.app[READER].sending
+            for chunk in log.chunks(gz):  # a slow client holds one piece, not the whole body
+                await rate.take(len(chunk))
+                await resp.write(chunk)
+        await resp.write_eof()
+    except ConnectionError:  # the client left
+        pass
+    return resp
 
 
 @_refusals
 async def run_frame(request: web.Request) -> web.StreamResponse:
-    car = _car(request)
-    run_id = _review_run(request)
+    _review_run(request)
     text = request.match_info["n"]
     if not (text.isascii() and text.isdigit() and len(text) <= 9):
         return _fail(404, "not_found", "no such frame")
+    run_dir, log = await _run_log(request)
     try:
         # One thread hop reads it all: scrubbing asks for many small frames in a row.
-        jpeg, etag = await asyncio.to_thread(
-            review.frame_jpeg, car.runs.data_dir, run_id, int(text)
-        )
+        jpeg, etag = await asyncio.to_thread(review.frame_jpeg, run_dir, log, int(text))
     except review.FrameNotFound:
-        return _fail(404, "not_found", f"run {run_id} has no frame {text}")
+        return _fail(404, "not_found", f"run {run_dir.name} has no frame {text}")
     headers = {"Cache-Control": FRAME_CACHE, "ETag": etag}
     if etag in request.headers.get("If-None-Match", ""):
         return web.Response(status=304, headers=headers)
@@ -346,14 +487,16 @@ async def run_set_excluded(request: web.Request) -> web.Response:
     body = await _json_object(request)
     if "ranges" not in body:
         return _fail(400, "bad_message", "the body needs 'ranges': [[first, last], ...]")
+    _run_dir, log = await _run_log(request)
     data_dir = _car(request).runs.data_dir
-    return await _change_excluded(review.set_excluded, data_dir, run_id, body["ranges"])
+    return await _change_excluded(review.set_excluded, data_dir, run_id, log, body["ranges"])
 
 
 @_refusals
 async def run_undo_excluded(request: web.Request) -> web.Response:
     run_id = _idle_run(request)
-    return await _change_excluded(review.undo_excluded, _car(request).runs.data_dir, run_id)
+    _run_dir, log = await _run_log(request)
+    return await _change_excluded(review.undo_excluded, _car(request).runs.data_dir, run_id, log)
 
 
 async def _change_excluded(change, *args) -> web.Response:
@@ -410,6 +553,19 @@ async def run_score(request: web.Request) -> web.Response:
 async def _close_jobs(app: web.Application) -> None:
     """On shutdown a running job stops at its next batch."""
     await asyncio.to_thread(app[JOBS].close)
+
+
+def _reader_limits(car: Car) -> ReaderLimits:
+    cfg = car.cfg.server
+    return ReaderLimits(
+        cache_bytes=int(cfg.log_cache_mb * 1024 * 1024),
+        memory_mb=cfg.log_reader_memory_mb,
+        cpu_share=cfg.log_reader_cpu_share,
+    )
+
+
+async def _close_reader(app: web.Application) -> None:
+    await app[READER].close()
 
 
 async def job_status(request: web.Request) -> web.Response:
@@ -580,9 +736,9 @@ def _too_deep(msg) -> bool:
     return False
 
 
-def _parse(text: str) -> dict:
-    if len(text) > MAX_CONTROL_BYTES:
-        raise _bad(f"message too large ({len(text)} bytes; the limit is {MAX_CONTROL_BYTES})")
+def _decode(text: str):
+    """JSON as every door takes it (websocket messages, HTTP bodies): finite numbers
+    within a float's range, at most MAX_JSON_DEPTH levels deep; Refused otherwise."""
     try:
         msg = json.loads(
             text,
@@ -593,11 +749,18 @@ def _parse(text: str) -> dict:
     except Refused:
         raise
     except RecursionError:  # nesting deeper than the interpreter's stack: still just bad input
-        raise _bad(f"message nested deeper than {MAX_JSON_DEPTH} levels") from None
+        raise _bad(f"nested deeper than {MAX_JSON_DEPTH} levels") from None
     except ValueError as exc:
         raise _bad(f"not valid JSON: {exc}") from None
     if text.count("{") + text.count("[") > MAX_JSON_DEPTH and _too_deep(msg):
-        raise _bad(f"message nested deeper than {MAX_JSON_DEPTH} levels")
+        raise _bad(f"nested deeper than {MAX_JSON_DEPTH} levels")
+    return msg
+
+
+def _parse(text: str) -> dict:
+    if len(text) > MAX_CONTROL_BYTES:
+        raise _bad(f"message too large ({len(text)} bytes; the limit is {MAX_CONTROL_BYTES})")
+    msg = _decode(text)
     if not isinstance(msg, dict):
         raise _bad("a message must be a JSON object with a 'type'")
     if not isinstance(msg.get("type"), str):
@@ -694,7 +857,7 @@ _NOW = 1e-9  # a receive timeout that takes what is waiting and never waits for 
 _ENDS = (WSMsgType.CLOSE, WSMsgType.CLOSING, WSMsgType.CLOSED, WSMsgType.ERROR)
 
 
-def _read(msg) -> dict | Refused:
+def _ws_parsed(msg) -> dict | Refused:
     """A message parsed, or the refusal to answer it with."""
     if msg.type == WSMsgType.TEXT:
         try:
@@ -728,7 +891,7 @@ async def _messages(ws: web.WebSocketResponse):
         msg = await ws.receive()
         if msg.type in _ENDS:
             return
-        yield [_read(msg)]
+        yield [_ws_parsed(msg)]
         # What aiohttp holds parsed already (its buffer is bounded: flow control). A receive
         # that had to wait for the loop ends the batch: what it brings was not waiting.
         waiting: list[dict | Refused] = []
@@ -746,7 +909,7 @@ async def _messages(ws: web.WebSocketResponse):
             if msg.type in _ENDS:
                 yield stop_first(waiting)
                 return
-            waiting.append(_read(msg))
+            waiting.append(_ws_parsed(msg))
         if waiting:
             yield stop_first(waiting)
 
@@ -796,7 +959,8 @@ async def websocket(request: web.Request) -> web.StreamResponse:
 
 
 def make_app(car: Car, token: str) -> web.Application:
-    app = web.Application(middlewares=[access], client_max_size=MAX_MODEL_BYTES + 1024 * 1024)
+    # client_max_size: a bound for aiohttp's own readers; the routes read bodies with _body
+    app = web.Application(middlewares=[bodies, access], client_max_size=MAX_REVIEW_BODY)
     app[SITE] = Site(car, token)
     app.router.add_get("/", index)
     app.router.add_static("/static/", STATIC_DIR, append_version=False)
@@ -807,6 +971,8 @@ def make_app(car: Car, token: str) -> web.Application:
     app.router.add_delete("/api/runs/{id}", run_delete)
     app[JOBS] = Jobs()
     app.on_cleanup.append(_close_jobs)
+    app[READER] = RunReader(_reader_limits(car), may_run=lambda: car.mode != "autonomous")
+    app.on_cleanup.append(_close_reader)
     app.router.add_get("/api/runs/{id}/log", run_log)
     app.router.add_get("/api/runs/{id}/frames/{n}", run_frame)
     app.router.add_put("/api/runs/{id}/excluded", run_set_excluded)

@@ -13,6 +13,7 @@ import pytest
 from browser_helpers import tiny_model
 from conftest import TOKEN
 
+from rolle import server
 from rolle.pipeline.runwriter import RunWriter
 
 
@@ -113,3 +114,41 @@ async def test_a_foreign_origin_with_the_token_is_still_refused(daemon, model):
     async with d.session.post(f"{d.url}/api/models", data=form(model), headers=headers) as r:
         assert r.status == 403
     assert uploaded(d) == []
+
+
+@pytest.mark.parametrize(
+    "params, headers",
+    [
+        ({"token": ""}, {}),  # an empty ?token= is no token: the cookie is what is left
+        ({"token": ""}, {"Authorization": "Basic dXNlcjpwYXNz"}),
+        ({}, {"Authorization": "Basic dXNlcjpwYXNz"}),  # nor is another scheme's header
+    ],
+    ids=["empty-token", "empty-token-and-basic", "basic"],
+)
+async def test_a_cookie_is_still_only_a_cookie_beside_an_empty_token_or_another_scheme(
+    daemon, model, params, headers
+):
+    d = daemon
+    await logged_in(d)
+    async with d.session.post(
+        f"{d.url}/api/models", data=form(model), params=params, headers=headers
+    ) as r:
+        assert r.status == 403
+        assert (await r.json())["code"] == "forbidden_origin"
+    assert uploaded(d) == []
+    async with d.session.get(f"{d.url}/api/status", params=params, headers=headers) as r:
+        assert r.status == 200  # reading still works with the cookie alone
+
+
+async def test_a_refused_cookie_request_earns_its_connection_no_trust(daemon, model):
+    """The guard below HTTP never evicts a trusted connection: a foreign page's cookie
+    must not make its connections so."""
+    d = daemon
+    guard = d.daemon.web_app[server.GUARD]
+    before = guard.counts["trusted"]
+    async with aiohttp.ClientSession(cookies={server.COOKIE: TOKEN}) as s:  # a new connection
+        async with s.post(
+            f"{d.url}/api/models", data=form(model), headers={"Origin": other_port(d)}
+        ) as r:
+            assert r.status == 403
+    assert guard.counts["trusted"] == before

@@ -570,8 +570,9 @@ def test_the_undo_history_is_bounded(tmp_path):
     from rolle.pipeline import review
 
     write_road_run(tmp_path, FRAMES, seed=3, run_id="road")
+    log = review.build_log(tmp_path / "runs" / "road")
     for i in range(review.MAX_UNDO + 20):
-        answer = review.set_excluded(tmp_path, "road", [[i % FRAMES, i % FRAMES]])
+        answer = review.set_excluded(tmp_path, "road", log, [[i % FRAMES, i % FRAMES]])
     assert answer["undo"] == review.MAX_UNDO
     meta = json.loads((tmp_path / "runs" / "road" / "run.json").read_text())
     assert len(meta["excluded_undo"]) == review.MAX_UNDO
