@@ -140,8 +140,9 @@ class Recorder:
         except queue.Full:
             self.dropped += 1
 
-    def predicted(self, index: int, value: float | None) -> None:
-        """The model's steering for frame `index` (None: no prediction for it)."""
+    def predicted(self, index: int, value: float | None, throttle: float | None = None) -> None:
+        """The model's steering for frame `index` (None: no prediction for it), and its
+        throttle (None: a steering-only model)."""
         if self._predictions is not None:
             self._predictions.put(index, value)
 

@@ -142,18 +142,32 @@ async def eventually(check, timeout: float = 5.0, interval: float = 0.05, what: 
         await asyncio.sleep(interval)
 
 
-def tiny_model(path: Path, steering: float = 0.25) -> Path:
+def tiny_model(
+    path: Path,
+    steering: float = 0.25,
+    throttle: float | None = None,
+    outputs: str | None = None,
+    width: int | None = None,
+) -> Path:
     """A valid steering model that always answers `steering`: float32 [N,3,66,200] -> [N,1].
+    With `throttle`, a two-output model answering [N,2] (steering, throttle) whose metadata
+    rolle.outputs is "steering,throttle" (`outputs` puts other metadata, `width` another
+    number of columns, to make the layouts the car refuses).
     Call it before starting a daemon: importing onnx holds the GIL for most of a second,
     even in a thread, which stalls the daemon's loop long enough for its watchdog."""
     import numpy as np
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
+    values = [steering] if throttle is None else [steering, throttle]
+    k = width or len(values)
+    values = (values + [0.0] * k)[:k]
+    if throttle is not None and outputs is None:
+        outputs = "steering,throttle"
     x = helper.make_tensor_value_info("yuv", TensorProto.FLOAT, ["N", 3, 66, 200])
-    y = helper.make_tensor_value_info("steering", TensorProto.FLOAT, ["N", 1])
-    weights = numpy_helper.from_array(np.zeros((3, 1), np.float32), "w")
-    bias = numpy_helper.from_array(np.array([steering], np.float32), "b")
+    y = helper.make_tensor_value_info("steering", TensorProto.FLOAT, ["N", k])
+    weights = numpy_helper.from_array(np.zeros((3, k), np.float32), "w")
+    bias = numpy_helper.from_array(np.array(values, np.float32), "b")
     nodes = [
         helper.make_node("ReduceMean", ["yuv"], ["m"], axes=[2, 3], keepdims=0),
         helper.make_node("MatMul", ["m", "w"], ["mw"]),
@@ -162,6 +176,9 @@ def tiny_model(path: Path, steering: float = 0.25) -> Path:
     graph = helper.make_graph(nodes, "tiny", [x], [y], initializer=[weights, bias])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
     model.ir_version = 8
+    if outputs is not None:
+        entry = model.metadata_props.add()
+        entry.key, entry.value = "rolle.outputs", outputs
     onnx.checker.check_model(model)
     path.write_bytes(model.SerializeToString())
     return path

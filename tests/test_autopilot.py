@@ -90,9 +90,9 @@ async def test_model_failure_triggers_failsafe(daemon, tmp_path, failure):
         async def broken(image):
             if failure == "raises":
                 raise RuntimeError("onnxruntime exploded")
-            return float("nan")
+            return float("nan"), None
 
-        model.steer = broken
+        model.predict = broken
         notice = await next_json(ws, "failsafe", timeout=5)
         assert "model failed" in notice["reason"]
         assert throttle_us(daemon) == pytest.approx(1500, abs=TICK)

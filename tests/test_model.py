@@ -103,8 +103,11 @@ def test_validate_names_a_wrong_input_shape(tmp_path):
 
 
 def test_validate_names_a_wrong_output_shape(tmp_path):
-    path = _mean_model(tmp_path / "two.onnx", out_shape=("N", 2))
-    with pytest.raises(ModelError, match=r"model output shape is \[N,2\], expected \[N,1\]"):
+    # [N,2] is a steering-and-throttle model now (tests/test_model_outputs.py): three is wrong.
+    path = _mean_model(tmp_path / "three.onnx", out_shape=("N", 3))
+    with pytest.raises(
+        ModelError, match=r"model output shape is \[N,3\], expected \[N,1\] or \[N,2\]"
+    ):
         validate_model(path)
 
 

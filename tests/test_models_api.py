@@ -94,11 +94,14 @@ async def test_the_listing_gives_each_model_its_date_size_outputs_and_validation
     # The simulator validated it before it activated it at start.
     assert shipped["validation"]["ok"] is True and shipped["validation"]["seconds"] >= 0
 
-    # A model with more outputs (the first one steers today): each is listed by its name.
-    status, _ = await upload(daemon, two_output_model(tmp_path / "two.onnx"))
+    # A model that predicts throttle too: its one [N, 2] output is listed. (Two separate
+    # outputs, once taken with the first one steering, are refused since issue 21.)
+    status, body = await upload(daemon, two_output_model(tmp_path / "two.onnx"))
+    assert status == 400 and body["code"] == "bad_model_outputs"
+    status, _ = await upload(daemon, tiny_model(tmp_path / "both.onnx", 0.1, throttle=0.3))
     assert status == 201
-    two = (await models(daemon))["two.onnx"]
-    assert [o["name"] for o in two["outputs"]] == ["steering", "throttle"]
+    both = (await models(daemon))["both.onnx"]
+    assert [(o["name"], o["shape"]) for o in both["outputs"]] == [("steering", ["N", 2])]
 
     await upload(daemon, tiny_model(tmp_path / "mine.onnx"))
     mine = (await models(daemon))["mine.onnx"]

@@ -38,6 +38,7 @@ from rolle.car.autopilot import Autopilot, ModelReplaced, ModelStalled
 from rolle.car.codes import Refused
 from rolle.car.lease import Lease
 from rolle.car.session import Session
+from rolle.car.throttle import model_throttle
 from rolle.car.wheels import Wheels
 from rolle.config import Config
 from rolle.errors import UserError
@@ -115,6 +116,8 @@ class Car:
         self.wheels = Wheels(pwm, steering, throttle, self._bus_failed, self._bus_recovered)
         self.autopilot = Autopilot()
         self.autopilot_throttle = cfg.autopilot.throttle
+        self.predicted_throttle: float | None = None  # the model's last, as it answered
+        self._model_drove: tuple[float, float] | None = None  # (throttle, monotonic time)
         self.mode = "manual"
         self.lease = Lease(cfg.failsafe.command_timeout_s, self._timed_out)
         self.latched = False
@@ -497,11 +500,13 @@ class Car:
 
     async def on_frame(self, frame: Frame) -> None:
         """For each newest frame: the autopilot's step, then the telemetry."""
-        predicted = latency_ms = None
+        predicted = latency_ms = predicted_throttle = None
         model = self.autopilot.model
+        drove, self._model_drove = self._model_drove, None
         if model is not None:
             try:
-                predicted = await self.autopilot.predict(frame.image)
+                predicted, predicted_throttle = await self.autopilot.predict(frame.image)
+                throttle = self._throttle_for(predicted_throttle, drove)
             except ModelReplaced:  # the new model steers from the next frame
                 pass
             except ModelStalled as exc:
@@ -514,13 +519,29 @@ class Car:
                     and self.autopilot.model is model
                     and self.holder is not None
                     and not self.autonomy.taking_over
-                    and self.wheels.write(predicted, self.autopilot_throttle)
+                    and self.wheels.write(predicted, throttle)
                 ):
                     self._model_at = time.monotonic()
+                    self._model_drove = (throttle, self._model_at)
                     latency_ms = (time.time() - frame.t) * 1000.0
+        self.predicted_throttle = predicted_throttle
         if self.recorder is not None:
-            self.recorder.predicted(frame.index, predicted)
+            self.recorder.predicted(frame.index, predicted, predicted_throttle)
         self.publish(frame, predicted, latency_ms)
+
+    def _throttle_for(self, predicted: float | None, drove: tuple[float, float] | None) -> float:
+        """The constant autonomous throttle, or a two-output model's own under its cap and
+        rise rate (rolle.car.throttle), rising from 0 when the model did not drive last frame."""
+        if predicted is None:
+            return self.autopilot_throttle
+        previous, at = drove if drove is not None else (0.0, time.monotonic())
+        return model_throttle(
+            predicted,
+            previous=previous,
+            dt_s=time.monotonic() - at,
+            cap=self.autopilot_throttle,
+            rise_per_s=self.cfg.autopilot.throttle_rise_per_s,
+        )
 
     def check_alive(self) -> None:
         """Autonomous mode needs fresh frames and a model that keeps steering; else stop.
@@ -572,6 +593,8 @@ class Car:
             "pilot": self.holder is not None,
             "fault": self.wheels.fault,
             "autopilot_throttle": self.autopilot_throttle,
+            "predicted_throttle": self.predicted_throttle,
+            "model_predicts_throttle": self.autopilot.predicts_throttle,
             "command_timeout_s": self.cfg.failsafe.command_timeout_s,
             "recorded_frames": rec.frames if rec else 0,
             "dropped_frames": rec.dropped if rec else 0,

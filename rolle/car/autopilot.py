@@ -44,13 +44,15 @@ class Autopilot:
         if old is not None and old is not model:
             old.close()
 
-    async def predict(self, image: np.ndarray) -> float:
-        """Steering for an upright frame. Raises on a model failure, ModelStalled on a hang.
-        A model whose process died is dropped (`model` becomes None)."""
+    async def predict(self, image: np.ndarray) -> tuple[float, float | None]:
+        """(steering, throttle) for an upright frame: the throttle as the model answered it
+        (rolle.car.throttle decides what drives), None for a steering-only model. Raises on
+        a model failure, ModelStalled on a hang. A model whose process died is dropped
+        (`model` becomes None)."""
         model = self.model
         started = time.perf_counter()
         try:
-            prediction = await model.steer(image)
+            prediction, throttle = await model.predict(image)
         except Exception:
             if model.closed:  # another model took over while this one answered
                 raise ModelReplaced from None
@@ -60,7 +62,11 @@ class Autopilot:
         if not math.isfinite(prediction):
             raise ValueError(f"model returned {prediction}")
         self.inference_ms = (time.perf_counter() - started) * 1000.0
-        return max(-1.0, min(1.0, float(prediction)))
+        return max(-1.0, min(1.0, float(prediction))), throttle
+
+    @property
+    def predicts_throttle(self) -> bool:
+        return bool(getattr(self.model, "predicts_throttle", False))
 
     def drop(self, model: SandboxedModel) -> None:
         """A model whose process is gone no longer drives; the next activation starts afresh."""

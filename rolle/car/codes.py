@@ -18,6 +18,9 @@ ANOTHER_PILOT = "another_pilot"  # another connection holds control
 NO_MODEL = "no_model"  # autonomous mode needs an active model
 MODEL_NOT_FOUND = "model_not_found"
 BAD_MODEL = "bad_model"  # an upload or activation that fails validation
+BAD_MODEL_OUTPUTS = (
+    "bad_model_outputs"  # outputs neither [N,1] steering nor [N,2] steering,throttle
+)
 MODEL_ACTIVE = "model_active"  # the active model cannot be deleted
 MODEL_SHIPPED = "model_shipped"  # a model shipped with RollE cannot be deleted
 CALIBRATING = "calibrating"  # a calibration request refused; the text says why
@@ -48,6 +51,7 @@ REFUSALS = (
     NO_MODEL,
     MODEL_NOT_FOUND,
     BAD_MODEL,
+    BAD_MODEL_OUTPUTS,
     MODEL_ACTIVE,
     MODEL_SHIPPED,
     CALIBRATING,

@@ -11,7 +11,6 @@ can take either as their expert.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -20,12 +19,17 @@ import numpy as np
 import onnxruntime as ort
 
 from rolle.gym.env import TrackEnv
-from rolle.pipeline.model import ModelError, check_file, trained_preprocess
+from rolle.pipeline.model import (
+    STEERING_THROTTLE,
+    ModelError,
+    check_file,
+    named_outputs,
+    trained_preprocess,
+)
 from rolle.pipeline.preprocess import INPUT_SHAPE, preprocess
 from rolle.sim.scoring import ExpertDriver
 
-OUTPUTS_KEY = "rolle.outputs"  # a model's metadata: its outputs, e.g. "steering,throttle"
-KNOWN_OUTPUTS = ("steering", "throttle")
+KNOWN_OUTPUTS = STEERING_THROTTLE  # a model's metadata OUTPUTS_KEY, e.g. "steering,throttle"
 
 
 class _Policy:
@@ -133,7 +137,7 @@ class OnnxPolicy(_Policy):
     def _check_outputs(self) -> tuple[tuple[str, ...], int]:
         outs = self._session.get_outputs()
         columns = sum(_width(o.shape) or 0 for o in outs)
-        names = _named_outputs(self.metadata) or tuple(o.name for o in outs)
+        names = named_outputs(self.metadata) or tuple(o.name for o in outs)
         if columns == 1:
             return ("steering",), 1
         if columns == 2 and tuple(names) == KNOWN_OUTPUTS:
@@ -189,17 +193,3 @@ def _width(shape) -> int | None:
     if len(shape) == 2 and isinstance(shape[1], int):
         return shape[1]
     return None
-
-
-def _named_outputs(metadata: dict[str, str]) -> tuple[str, ...] | None:
-    """rolle.outputs as JSON (["steering", "throttle"]) or as a list ("steering,throttle")."""
-    text = metadata.get(OUTPUTS_KEY)
-    if not text:
-        return None
-    try:
-        names = json.loads(text)
-    except ValueError:
-        names = text.split(",")
-    if not isinstance(names, list):
-        return None
-    return tuple(str(n).strip() for n in names)

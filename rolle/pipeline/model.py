@@ -1,10 +1,12 @@
 """The steering model the car drives with: an ONNX file run by onnxruntime.
 
 The car never imports torch. Any ONNX file whose input is float32 [N, 3, 66, 200]
-(the YUV planes from `rolle.pipeline.preprocess`, values 0..255) and whose output is
-[N, 1] steering can drive; `validate_model` checks that before a model is used.
-A model that answers NaN or infinity raises `ModelError`, so the drive loop can
-stop the car instead of steering with garbage.
+(the YUV planes from `rolle.pipeline.preprocess`, values 0..255) can drive if its one
+output is either [N, 1] (steering; the throttle is the car's constant) or [N, 2] with
+metadata `rolle.outputs` = "steering,throttle" (the model chooses its throttle too).
+Any other output layout is refused with code `bad_model_outputs`; `validate_model`
+checks all this before a model is used. A model that answers NaN or infinity raises
+`ModelError`, so the drive loop can stop the car instead of driving with garbage.
 
 A model is code: a small file can ask onnxruntime for gigabytes or loop for ever.
 `validate_isolated` therefore runs `validate_model` in a separate process, with an
@@ -34,7 +36,50 @@ from rolle.pipeline.preprocess import INPUT_SHAPE, preprocess
 
 
 class ModelError(UserError, RuntimeError):
-    """A model that cannot be loaded or answered badly; one line for the user."""
+    """A model that cannot be loaded or answered badly; one line for the user. `code`,
+    when set, is the refusal's machine code (else the caller's own, `bad_model`)."""
+
+    def __init__(self, text: str, code: str | None = None) -> None:
+        super().__init__(text)
+        if code is not None:
+            self.code = code
+
+
+OUTPUTS_KEY = "rolle.outputs"  # a model's metadata: what its output columns are
+STEERING = ("steering",)
+STEERING_THROTTLE = ("steering", "throttle")
+BAD_OUTPUTS = "bad_model_outputs"  # rolle.car.codes.BAD_MODEL_OUTPUTS
+
+
+def named_outputs(metadata: dict[str, str]) -> tuple[str, ...] | None:
+    """`rolle.outputs` as a list ("steering,throttle") or as JSON (["steering", "throttle"])."""
+    text = metadata.get(OUTPUTS_KEY)
+    if not text:
+        return None
+    try:
+        names = json.loads(text)
+    except ValueError:
+        names = text.split(",")
+    if not isinstance(names, list):
+        return None
+    return tuple(str(n).strip() for n in names)
+
+
+def output_layout(width, metadata: dict[str, str], name: str = "the model") -> tuple[str, ...]:
+    """What a model's one output means, from its width (values per frame) and metadata:
+    ("steering",) for [N, 1] (with no `rolle.outputs`, or "steering"), ("steering",
+    "throttle") for [N, 2] named so. ModelError (code bad_model_outputs) for any other."""
+    names = named_outputs(metadata)
+    if width == 1 and names in (None, STEERING):
+        return STEERING
+    if width == 2 and names == STEERING_THROTTLE:
+        return STEERING_THROTTLE
+    said = "no rolle.outputs" if names is None else f"rolle.outputs {','.join(names)!r}"
+    raise ModelError(
+        f"{name} answers {width} values per frame with {said}: expected [N,1] (steering) "
+        'or [N,2] with metadata rolle.outputs = "steering,throttle"',
+        code=BAD_OUTPUTS,
+    )
 
 
 def _session(path: Path, threads: int) -> ort.InferenceSession:
@@ -74,7 +119,9 @@ def check_file(p: Path) -> None:
 
 
 class SteeringModel:
-    """One loaded model. `predict` takes one preprocessed frame and returns steering in [-1, 1]."""
+    """One loaded model. `predict` takes one preprocessed frame and returns steering in
+    [-1, 1]; `predict_both` returns (steering, throttle), throttle None for a steering-only
+    model. `outputs` names the model's columns (`output_layout`)."""
 
     def __init__(self, path: str | os.PathLike, threads: int = 1) -> None:
         p = Path(path)
@@ -85,17 +132,21 @@ class SteeringModel:
         self.name = p.name
         self.threads = threads
         self._session = _session(p, threads)
-        self._check_signature()
         meta = self._session.get_modelmeta()
         self.metadata: dict[str, str] = dict(meta.custom_metadata_map or {})
+        self._check_signature()
         self.trained_preprocess = trained_preprocess(self.metadata)
 
     def _check_signature(self) -> None:
         inputs, outputs = self._session.get_inputs(), self._session.get_outputs()
         if len(inputs) != 1:
             raise ModelError(f"{self.name} has {len(inputs)} inputs, expected 1")
-        if len(outputs) < 1:
-            raise ModelError(f"{self.name} has no outputs")
+        if len(outputs) != 1:
+            raise ModelError(
+                f"{self.name} has {len(outputs)} outputs: expected one, [N,1] (steering) "
+                'or [N,2] with metadata rolle.outputs = "steering,throttle"',
+                code=BAD_OUTPUTS,
+            )
         inp, out = inputs[0], outputs[0]
         if inp.type != "tensor(float)":
             raise ModelError(f"{self.name} input type is {inp.type}, expected tensor(float)")
@@ -105,44 +156,78 @@ class SteeringModel:
                 f"model input shape is {_shape_text(inp.shape)}, expected [N,3,66,200]"
             )
         oshape = _dims(out.shape)
-        if len(oshape) != 2 or oshape[0] not in ("N", 1) or oshape[1] not in (1, "N"):
-            raise ModelError(f"model output shape is {_shape_text(out.shape)}, expected [N,1]")
+        if len(oshape) != 2 or oshape[0] not in ("N", 1) or oshape[1] not in (1, 2, "N"):
+            raise ModelError(
+                f"model output shape is {_shape_text(out.shape)}, expected [N,1] or [N,2]",
+                code=BAD_OUTPUTS,
+            )
+        # A width onnxruntime cannot tell ("N") is taken at its name's word, and checked
+        # against what the model answers (`_run`).
+        width = (
+            oshape[1]
+            if isinstance(oshape[1], int)
+            else len(named_outputs(self.metadata) or STEERING)
+        )
+        self.outputs = output_layout(width, self.metadata, self.name)
         self._input = inp.name
         self._output = out.name
         self.dynamic_batch = shape[0] == "N"
 
+    @property
+    def predicts_throttle(self) -> bool:
+        return self.outputs == STEERING_THROTTLE
+
     def _run(self, batch: np.ndarray) -> np.ndarray:
+        """[N, columns] as the model answered them (not yet checked for NaN)."""
         try:
             (y,) = self._session.run([self._output], {self._input: batch})
         except Exception as exc:  # a model that fails at run time is a model failure
             raise ModelError(f"{self.name} failed to run: {str(exc).splitlines()[0]}") from None
         y = np.asarray(y, dtype=np.float32).reshape(len(batch), -1)
-        if y.shape[1] != 1:
-            raise ModelError(f"{self.name} answered {y.shape[1]} values per frame, expected 1")
-        return y[:, 0]
+        if y.shape[1] != len(self.outputs):
+            raise ModelError(
+                f"{self.name} answered {y.shape[1]} values per frame, expected "
+                f"{len(self.outputs)} ({','.join(self.outputs)})",
+                code=BAD_OUTPUTS,
+            )
+        return y
 
-    def predict_batch(self, x: np.ndarray) -> np.ndarray:
-        """float32 [N, 3, 66, 200] -> steering [N] in [-1, 1]; NaN or infinity raises ModelError."""
+    def predict_both_batch(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """float32 [N, 3, 66, 200] -> (steering [N], throttle [N] or None), each in [-1, 1];
+        NaN or infinity in either raises ModelError."""
         x = np.ascontiguousarray(x, dtype=np.float32)
         if x.ndim != 4 or x.shape[1:] != INPUT_SHAPE:
             raise ValueError(f"expected a [N, 3, 66, 200] batch, got shape {list(x.shape)}")
         if len(x) == 0:
-            return np.zeros(0, np.float32)
+            empty = np.zeros(0, np.float32)
+            return empty, (empty.copy() if self.predicts_throttle else None)
         if self.dynamic_batch:
             y = self._run(x)
         else:
             y = np.concatenate([self._run(x[i : i + 1]) for i in range(len(x))])
-        if not np.all(np.isfinite(y)):
-            bad = y[~np.isfinite(y)][0]
-            raise ModelError(f"{self.name} answered {bad} steering, not a finite number")
-        return np.clip(y, -1.0, 1.0)
+        for column, what in enumerate(self.outputs):
+            bad = y[:, column][~np.isfinite(y[:, column])]
+            if len(bad):
+                raise ModelError(f"{self.name} answered {bad[0]} {what}, not a finite number")
+        y = np.clip(y, -1.0, 1.0)
+        return y[:, 0], (y[:, 1] if self.predicts_throttle else None)
 
-    def predict(self, x_chw: np.ndarray) -> float:
-        """One preprocessed frame, float32 [3, 66, 200] (or [1, 3, 66, 200]) -> steering."""
+    def predict_batch(self, x: np.ndarray) -> np.ndarray:
+        """float32 [N, 3, 66, 200] -> steering [N] in [-1, 1]; NaN or infinity raises ModelError."""
+        return self.predict_both_batch(x)[0]
+
+    def predict_both(self, x_chw: np.ndarray) -> tuple[float, float | None]:
+        """One preprocessed frame, float32 [3, 66, 200] (or [1, 3, 66, 200]) -> (steering,
+        throttle or None)."""
         x = np.asarray(x_chw, dtype=np.float32)
         if x.shape == INPUT_SHAPE:
             x = x[None]
-        return float(self.predict_batch(x)[0])
+        steer, thr = self.predict_both_batch(x)
+        return float(steer[0]), (None if thr is None else float(thr[0]))
+
+    def predict(self, x_chw: np.ndarray) -> float:
+        """One preprocessed frame, float32 [3, 66, 200] (or [1, 3, 66, 200]) -> steering."""
+        return self.predict_both(x_chw)[0]
 
     def __repr__(self) -> str:
         return f"SteeringModel({str(self.path)!r}, threads={self.threads})"
@@ -158,9 +243,9 @@ def validate_model(path: str | os.PathLike, threads: int = 1) -> SteeringModel:
     inputs = [("blank", np.zeros(INPUT_SHAPE, np.float32))]
     inputs += [(label, preprocess(frame, crop)) for label, frame in camera_like()]
     for label, x in inputs:
-        y = float(model._run(x[None])[0])
-        if not math.isfinite(y):
-            raise ModelError(f"{model.name} answers {y} for a {label} frame")
+        for what, y in zip(model.outputs, model._run(x[None])[0], strict=True):
+            if not math.isfinite(y):
+                raise ModelError(f"{model.name} answers {y} {what} for a {label} frame")
     return model
 
 
@@ -184,8 +269,15 @@ def autopilot_steering(
     A model that records its training crop is driven with that crop, whatever the
     config says: its input must look like what it learned from.
     """
+    return autopilot_prediction(model, upright_bgr, preprocess_cfg)[0]
+
+
+def autopilot_prediction(
+    model: SteeringModel, upright_bgr: np.ndarray, preprocess_cfg: PreprocessConfig
+) -> tuple[float, float | None]:
+    """`autopilot_steering`, with the model's throttle (None for a steering-only model)."""
     cfg = getattr(model, "trained_preprocess", None) or preprocess_cfg
-    return model.predict(preprocess(upright_bgr, cfg))
+    return model.predict_both(preprocess(upright_bgr, cfg))
 
 
 # -- validation in a separate, killable process --
@@ -254,6 +346,7 @@ def validation_report(
             "ok": True,
             "name": model.name,
             "dynamic_batch": model.dynamic_batch,
+            "outputs": list(model.outputs),
             "metadata": model.metadata,
         }
     except Exception as exc:  # ModelError, MemoryError, whatever else onnxruntime raises
@@ -271,7 +364,10 @@ def failure(exc: BaseException) -> dict:
     if isinstance(exc, MemoryError):
         return {"memory": True, "error": "out of memory"}
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-    return {"memory": any(w in text.lower() for w in _MEMORY_WORDS), "error": text[:300]}
+    out = {"memory": any(w in text.lower() for w in _MEMORY_WORDS), "error": text[:300]}
+    if isinstance(getattr(exc, "code", None), str):
+        out["code"] = exc.code
+    return out
 
 
 def _validate_here(path: str, memory_mb: int, timeout_s: float, threads: int) -> None:
@@ -338,7 +434,8 @@ def validation_verdict(
                 return report
             if report.get("memory"):
                 raise too_big
-            raise ModelError(str(report.get("error") or "the model failed validation"))
+            code = report.get("code") if isinstance(report.get("code"), str) else None
+            raise ModelError(str(report.get("error") or "the model failed validation"), code)
     if returncode < 0:
         if -returncode in _TIMEOUT_SIGNALS:
             raise too_slow

@@ -38,6 +38,8 @@ import numpy as np
 from rolle.config import AutopilotConfig, PreprocessConfig
 from rolle.pipeline.model import (
     STARTUP_S,
+    STEERING,
+    STEERING_THROTTLE,
     ModelError,
     check_file,
     child_environment,
@@ -251,6 +253,12 @@ class ModelInfo:
         self.metadata: dict[str, str] = dict(report.get("metadata") or {})
         self.trained_preprocess = trained_preprocess(self.metadata)
         self.dynamic_batch = bool(report.get("dynamic_batch"))
+        self.outputs = tuple(report.get("outputs") or STEERING)
+
+    @property
+    def predicts_throttle(self) -> bool:
+        """A model whose one output is [N, 2], steering and throttle (its metadata says so)."""
+        return self.outputs == STEERING_THROTTLE
 
 
 # -- the autopilot's: asynchronous, one frame at a time --
@@ -303,7 +311,7 @@ class SandboxedModel(ModelInfo):
             raise
         self._waiting = None
         if reply is not _DIED and reply[0] == protocol.REPORT:
-            report = parse_report(reply[4])
+            report = parse_report(reply[-1])
             if report.get("ok"):
                 self._adopt(report)
                 return self
@@ -324,6 +332,11 @@ class SandboxedModel(ModelInfo):
 
     async def steer(self, image: np.ndarray) -> float:
         """Steering for an upright BGR frame (the model's own crop, else the config's)."""
+        return (await self.predict(image))[0]
+
+    async def predict(self, image: np.ndarray) -> tuple[float, float | None]:
+        """(steering, throttle) for an upright BGR frame; throttle None for a model that
+        predicts none. NaN or infinity in either is the worker's ModelError."""
         deadline = self._loop.time() + self.limits.timeout_s
         if self._waiting is not None:  # an answer still owed to a call that was cancelled
             await self._answer(deadline)
@@ -332,18 +345,21 @@ class SandboxedModel(ModelInfo):
         if image.dtype != np.uint8 or image.ndim != 3:
             raise ValueError(f"expected an H x W x 3 uint8 frame, got {image.dtype} {image.shape}")
         self.process.buffer.put(image)
-        return await self._ask(protocol.FRAME, deadline, *image.shape)
+        steer, thr = await self._ask(protocol.FRAME, deadline, *image.shape)
+        return steer, (thr if self.predicts_throttle else None)
 
     async def echo(self) -> float:
         """A round trip with nothing to run (bench/sandbox.py measures the handshake)."""
-        return await self._ask(protocol.ECHO, self._loop.time() + self.limits.timeout_s)
+        return (await self._ask(protocol.ECHO, self._loop.time() + self.limits.timeout_s))[0]
 
-    async def _ask(self, kind: int, deadline: float, a: int = 0, b: int = 0, c: int = 0) -> float:
+    async def _ask(
+        self, kind: int, deadline: float, a: int = 0, b: int = 0, c: int = 0
+    ) -> tuple[float, float]:
         self._waiting = self._loop.create_future()
         self._waiting_seq = self.process.request(kind, a, b, c)
         return await self._answer(deadline)
 
-    async def _answer(self, deadline: float) -> float:
+    async def _answer(self, deadline: float) -> tuple[float, float]:
         waiting = self._waiting
         # asyncio.wait neither cancels the future nor swallows our own cancellation.
         done, _ = await asyncio.wait({waiting}, timeout=max(0.0, deadline - self._loop.time()))
@@ -358,14 +374,14 @@ class SandboxedModel(ModelInfo):
         reply = waiting.result()
         if reply is _DIED:
             raise self.process.death(await self._exit_status())
-        kind, _seq, value, ms, body = reply
+        kind, _seq, value, throttle, ms, body = reply
         if kind == protocol.ERROR:
             error, fatal = error_of(self.name, body, self.limits)
             if fatal:
                 self._end()
             raise error
         self.last_ms = ms
-        return value
+        return value, throttle
 
     def _readable(self) -> None:
         replies = self.process.read()

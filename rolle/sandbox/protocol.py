@@ -17,16 +17,19 @@ import tempfile
 import numpy as np
 
 REQUEST = struct.Struct("<BIIII")  # kind, seq, a, b, c
-REPLY = struct.Struct("<BIdfI")  # kind, seq, value, the worker's own ms, body bytes
+# kind, seq, value, throttle (NaN for a steering-only model), the worker's own ms, body bytes
+REPLY = struct.Struct("<BIddfI")
 
 # Requests: what lies in the buffer at offset 0, and what the worker answers.
-FRAME = 1  # an upright BGR uint8 frame, a x b x c: one steering value
-BATCH = 2  # a preprocessed float32 [a, 3, 66, 200]: a steering values, float32 at offset 0
+FRAME = 1  # an upright BGR uint8 frame, a x b x c: its steering (and throttle)
+# a preprocessed float32 [a, 3, 66, 200]: a steering values, float32 at offset 0, and for a
+# model that predicts throttle a throttle values after them
+BATCH = 2
 ECHO = 3  # nothing to run: the cost of the round trip itself (bench/sandbox.py)
 
 # Replies.
 REPORT = 1  # once, after loading: the validation report (JSON body)
-ANSWER = 2  # value: the steering (FRAME), or how many values are in the buffer (BATCH)
+ANSWER = 2  # value: the steering (FRAME), or how many frames were answered (BATCH)
 ERROR = 3  # JSON body {"error", "memory", "fatal"}; after a fatal one the worker exits
 
 MAX_BODY = 64 * 1024
@@ -115,22 +118,22 @@ def write_all(fd: int, data: bytes) -> None:
 
 
 class ReplyReader:
-    """Bytes from the reply pipe in, whole replies out: (kind, seq, value, ms, body)."""
+    """Bytes from the reply pipe in, whole replies out: (kind, seq, value, throttle, ms, body)."""
 
     def __init__(self) -> None:
         self._buf = bytearray()
 
-    def feed(self, data: bytes) -> list[tuple[int, int, float, float, bytes]]:
+    def feed(self, data: bytes) -> list[tuple[int, int, float, float, float, bytes]]:
         """ValueError for a reply no worker of ours sends (the caller kills the process)."""
         self._buf += data
         out = []
         while len(self._buf) >= REPLY.size:
-            kind, seq, value, ms, n = REPLY.unpack_from(self._buf)
+            kind, seq, value, throttle, ms, n = REPLY.unpack_from(self._buf)
             if kind not in (REPORT, ANSWER, ERROR) or n > MAX_BODY:
                 raise ValueError("the sandbox sent a malformed reply")
             if len(self._buf) < REPLY.size + n:
                 break
             body = bytes(self._buf[REPLY.size : REPLY.size + n])
             del self._buf[: REPLY.size + n]
-            out.append((kind, seq, value, ms, body))
+            out.append((kind, seq, value, throttle, ms, body))
         return out

@@ -54,7 +54,7 @@ class ScoringModel(ModelInfo):
         )
         try:
             reply = self._wait(0, limits.validate_timeout_s + STARTUP_S, loading=True)
-            report = parse_report(reply[4]) if reply is not None else None
+            report = parse_report(reply[-1]) if reply is not None else None
             if report is None or not report.get("ok"):
                 raise self.process.verdict(self._exit_status(), report)
             self._adopt(report)
@@ -64,12 +64,17 @@ class ScoringModel(ModelInfo):
 
     def predict_batch(self, x: np.ndarray) -> np.ndarray:
         """float32 [N, 3, 66, 200] -> steering [N] in [-1, 1], as SteeringModel's."""
+        return self.predict_both_batch(x)[0]
+
+    def predict_both_batch(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(steering [N], throttle [N] or None), as SteeringModel's."""
         x = np.asarray(x, dtype=np.float32)
         if x.ndim != 4 or x.shape[1:] != INPUT_SHAPE:
             raise ValueError(f"expected a [N, 3, 66, 200] batch, got shape {list(x.shape)}")
         n = len(x)
         if n == 0:
-            return np.zeros(0, np.float32)
+            empty = np.zeros(0, np.float32)
+            return empty, (empty.copy() if self.predicts_throttle else None)
         self.process.buffer.put(x)
         seq = self.process.request(protocol.BATCH, n)
         # The CPU limit is per frame; by the clock, a niced process beside a busy car may
@@ -78,9 +83,11 @@ class ScoringModel(ModelInfo):
         if reply is None:
             raise self.process.death(self._exit_status())
         if reply[0] == protocol.ERROR:
-            error, _fatal = error_of(self.name, reply[4], self.limits)
+            error, _fatal = error_of(self.name, reply[-1], self.limits)
             raise error
-        return np.clip(self.process.buffer.array(np.float32, (n,)).copy(), -1.0, 1.0)
+        columns = 2 if self.predicts_throttle else 1
+        y = np.clip(self.process.buffer.array(np.float32, (columns * n,)).copy(), -1.0, 1.0)
+        return y[:n], (y[n:] if self.predicts_throttle else None)
 
     def _wait(self, seq: int, timeout: float, loading: bool = False):
         """The reply to `seq`, or None if the process ended (or was killed: too slow, stopped)."""

@@ -7,6 +7,7 @@ Importing this module imports numpy, onnxruntime and OpenCV.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import time
@@ -37,9 +38,18 @@ class Worker:
         self.crop = PreprocessConfig(crop_top=spec["crop_top"], crop_bottom=spec["crop_bottom"])
         self.model = None
 
-    def send(self, kind: int, seq: int, value: float = 0.0, ms: float = 0.0, body=None) -> None:
+    def send(
+        self,
+        kind: int,
+        seq: int,
+        value: float = 0.0,
+        throttle: float = math.nan,
+        ms: float = 0.0,
+        body=None,
+    ) -> None:
         raw = b"" if body is None else json.dumps(body).encode()[: protocol.MAX_BODY]
-        protocol.write_all(self.replies, protocol.REPLY.pack(kind, seq, value, ms, len(raw)) + raw)
+        header = protocol.REPLY.pack(kind, seq, value, throttle, ms, len(raw))
+        protocol.write_all(self.replies, header + raw)
 
     def start(self, spec: dict) -> bool:
         base_mb = limit_address_space(int(spec["memory_mb"]))
@@ -51,18 +61,27 @@ class Worker:
         self.send(protocol.REPORT, 0, body=report)
         return self.model is not None
 
-    def run(self, kind: int, a: int, b: int, c: int) -> float:
+    def run(self, kind: int, a: int, b: int, c: int) -> tuple[float, float]:
+        """(value, throttle): throttle NaN when the model predicts none."""
         if kind not in (protocol.FRAME, protocol.BATCH, protocol.ECHO):
             raise ValueError(f"unknown request {kind}")
         if not self.buffer.follow(protocol.frame_bytes(a, b, c, kind)):
             raise ValueError("the request is larger than the shared buffer")
         if kind == protocol.FRAME:
-            return self.model.predict(preprocess(self.buffer.array(np.uint8, (a, b, c)), self.crop))
+            frame = preprocess(self.buffer.array(np.uint8, (a, b, c)), self.crop)
+            steer, thr = self.model.predict_both(frame)
+            return steer, (math.nan if thr is None else thr)
         if kind == protocol.BATCH:
-            y = self.model.predict_batch(self.buffer.array(np.float32, (a, *INPUT_SHAPE)))
-            self.buffer.array(np.float32, (a,))[:] = y
-            return float(a)
-        return 0.0
+            steer, thr = self.model.predict_both_batch(
+                self.buffer.array(np.float32, (a, *INPUT_SHAPE))
+            )
+            columns = 1 if thr is None else 2
+            out = self.buffer.array(np.float32, (columns * a,))
+            out[:a] = steer
+            if thr is not None:
+                out[a:] = thr
+            return float(a), math.nan
+        return 0.0, math.nan
 
     def serve(self) -> int:
         while True:
@@ -74,7 +93,7 @@ class Worker:
             started = time.perf_counter()
             signal.setitimer(signal.ITIMER_PROF, self.cpu_s * max(1, frames))
             try:
-                value = self.run(kind, a, b, c)
+                value, throttle = self.run(kind, a, b, c)
             except Exception as exc:  # ModelError, onnxruntime's own, a bad request
                 signal.setitimer(signal.ITIMER_PROF, 0)
                 info = failure(exc)
@@ -84,4 +103,5 @@ class Worker:
                     return 1
                 continue
             signal.setitimer(signal.ITIMER_PROF, 0)
-            self.send(protocol.ANSWER, seq, value, (time.perf_counter() - started) * 1000.0)
+            ms = (time.perf_counter() - started) * 1000.0
+            self.send(protocol.ANSWER, seq, value, throttle, ms)
