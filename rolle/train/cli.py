@@ -177,6 +177,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="how much a takeover frame (a correction of the model) counts in the loss "
         "against a manual one",
     )
+    p.add_argument(
+        "--outputs",
+        choices=("steering", "steering,throttle"),
+        default="steering",
+        help="what the model predicts: steering (the car drives at the constant autonomous "
+        "throttle) or steering,throttle (the model chooses its speed, under that throttle "
+        "as a cap; the runs' recorded throttle is the label)",
+    )
+    p.add_argument(
+        "--throttle-weight",
+        type=positive_float,
+        default=0.5,
+        metavar="W",
+        help="with --outputs steering,throttle: the throttle's weight in the loss against "
+        "the steering's 1 (default 0.5: steering keeps the car on the road)",
+    )
+    p.add_argument(
+        "--throttle-smooth-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="a person's recorded throttle is averaged over this many seconds before it is "
+        "learned (default 0.5; 0: as recorded; the simulator expert's is never smoothed)",
+    )
 
 
 def train_command(args) -> int:
@@ -184,7 +208,7 @@ def train_command(args) -> int:
     import torch
 
     from rolle.train import device as devices
-    from rolle.train.data import TAKEOVER_WEIGHT, load_dataset
+    from rolle.train.data import TAKEOVER_WEIGHT, THROTTLE_SMOOTH_S, load_dataset
     from rolle.train.export import OPSET, export_onnx, model_metadata
     from rolle.train.model import PilotNet, parameter_count
     from rolle.train.progress import Progress, clock
@@ -202,7 +226,12 @@ def train_command(args) -> int:
         val_split=args.val_split,
         seed=args.seed,
         balance=bool(getattr(args, "balance", False)),
+        outputs=2 if getattr(args, "outputs", "steering") == "steering,throttle" else 1,
+        throttle_weight=getattr(args, "throttle_weight", 0.5),
     )
+    smooth_s = getattr(args, "throttle_smooth_s", None)
+    if smooth_s is not None and not 0.0 <= smooth_s <= 10.0:
+        raise UserError(f"--throttle-smooth-s must lie between 0 and 10, got {smooth_s:g}")
 
     t0 = time.monotonic()
     loading = Progress(1)
@@ -219,6 +248,7 @@ def train_command(args) -> int:
         include_autonomous=include_autonomous,
         progress=loaded,
         takeover_weight=takeover_weight,
+        throttle_smooth_s=THROTTLE_SMOOTH_S if smooth_s is None else smooth_s,
     )
     loading.close()
     load_s = time.monotonic() - t0
@@ -271,7 +301,8 @@ def train_command(args) -> int:
         "created": created,
         "software": {"rolle": __version__, "torch": torch.__version__},
         "architecture": "PilotNet (Bojarski et al. 2016), ELU, output clamped to [-1, 1]",
-        "parameters": parameter_count(PilotNet()),
+        "parameters": parameter_count(PilotNet(settings.outputs)),
+        "outputs": "steering,throttle" if settings.outputs == 2 else "steering",
         "onnx": {"opset": OPSET, "max_abs_diff_vs_torch": diff},
         "seed": settings.seed,
         "epochs": settings.epochs,
@@ -279,6 +310,7 @@ def train_command(args) -> int:
         "best_val_mse": result.val_mse[result.best_epoch - 1],
         "train_mse": result.train_mse,
         "val_mse": result.val_mse,
+        "val_throttle_mse": result.val_throttle_mse or None,
         "epoch_seconds": [round(s, 2) for s in result.epoch_seconds],
         "hyperparameters": {
             "lr": settings.lr,
@@ -288,6 +320,8 @@ def train_command(args) -> int:
             "balance": settings.balance,
             "loss": "MSE" if kinds["takeover"] == 0 or takeover_weight == 1 else "weighted MSE",
             "takeover_weight": takeover_weight,
+            "throttle_weight": settings.throttle_weight if settings.outputs == 2 else None,
+            "throttle_smooth_s": THROTTLE_SMOOTH_S if smooth_s is None else smooth_s,
             "include_autonomous": include_autonomous,
             "optimizer": "Adam",
             "augment": settings.augment.as_dict(),

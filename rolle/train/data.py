@@ -31,6 +31,8 @@ HIST_BINS = 21  # as rolle.pipeline.runreader.steering_histogram: a bin centred 
 # How much a takeover frame counts in the loss against a manual one. Still provisional: in the
 # DAgger measurement (docs/learning.md) weights 1, 2 and 4 all scored 100% held out, no winner.
 TAKEOVER_WEIGHT = 2.0
+# A person's throttle is smoothed over this long (measured in docs/interfaces.md, `rolle train`).
+THROTTLE_SMOOTH_S = 0.5
 
 
 @dataclass
@@ -41,10 +43,14 @@ class Dataset:
     timestamps: np.ndarray  # float64 [N]
     sources: list[dict] = field(default_factory=list)
     weights: np.ndarray | None = None  # float32 [N]: each frame's weight in the loss (default 1)
+    # float32 [N]: the throttle each frame was driven with (smoothed: `smooth_throttle`)
+    throttle: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.weights is None:
             self.weights = np.ones(len(self.steering), np.float32)
+        if self.throttle is None:
+            self.throttle = np.zeros(len(self.steering), np.float32)
 
     def __len__(self) -> int:
         return len(self.steering)
@@ -88,11 +94,13 @@ def load_dataset(
     workers: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     takeover_weight: float = TAKEOVER_WEIGHT,
+    throttle_smooth_s: float = THROTTLE_SMOOTH_S,
 ) -> Dataset:
     """Read runs (folders, zips, Udacity logs, Donkeycar tubs) into memory, preprocessed.
 
     Each source's entry counts its frames by kind: manual, takeover, autonomous_used,
-    autonomous_left_out and excluded.
+    autonomous_left_out and excluded. The throttle of a run a person drove is smoothed
+    over `throttle_smooth_s` (`smooth_throttle`); the simulator's expert's is kept as is.
     """
     runs = open_sources(paths)
     try:
@@ -118,12 +126,19 @@ def load_dataset(
         run_ids = np.empty(total, np.int32)
         stamps = np.empty(total, np.float64)
         weights = np.ones(total, np.float32)
+        throttle = np.empty(total, np.float32)
         for i, (ri, _run, s) in enumerate(jobs):
             steering[i] = s.steering
+            throttle[i] = s.throttle
             run_ids[i] = ri
             stamps[i] = s.timestamp
             if s.mode == "takeover":
                 weights[i] = takeover_weight
+        for ri, run in enumerate(runs):
+            if (run.meta.get("sim") or {}).get("driver") == "expert":
+                continue  # the speed profile's own throttle: nothing to smooth
+            mine = np.flatnonzero(run_ids == ri)
+            throttle[mine] = smooth_throttle(stamps[mine], throttle[mine], throttle_smooth_s)
 
         def decode(i: int) -> int:
             _ri, run, s = jobs[i]
@@ -136,10 +151,32 @@ def load_dataset(
             for done, _ in enumerate(pool.map(decode, range(total)), start=1):
                 if progress and (done % 256 == 0 or done == total):
                     progress(done, total)
-        return Dataset(images, steering, run_ids, stamps, sources, weights)
+        return Dataset(images, steering, run_ids, stamps, sources, weights, throttle)
     finally:
         for run in runs:
             run.close()
+
+
+def smooth_throttle(timestamps: np.ndarray, throttle: np.ndarray, window_s: float) -> np.ndarray:
+    """A person's throttle as a centred moving average over `window_s` seconds (0: as is).
+
+    A thumb on a trigger or a key held and let go gives a throttle that jumps between a
+    few values many times a second; a model cannot learn when the jumps come, only the
+    speed they average to, and it learns that faster from the average. Centred, so a
+    braking point stays where it was. Frames in timestamp order; gaps split nothing (the
+    window is by time, not by frame count)."""
+    t = np.asarray(timestamps, np.float64)
+    y = np.asarray(throttle, np.float64)
+    if window_s <= 0 or len(y) < 2:
+        return y.astype(np.float32)
+    order = np.argsort(t, kind="stable")
+    ts, ys = t[order], y[order]
+    sums = np.concatenate([[0.0], np.cumsum(ys)])
+    lo = np.searchsorted(ts, ts - window_s / 2, side="left")
+    hi = np.searchsorted(ts, ts + window_s / 2, side="right")
+    out = np.empty_like(ys)
+    out[order] = (sums[hi] - sums[lo]) / (hi - lo)
+    return out.astype(np.float32)
 
 
 def balance_weights(steering: np.ndarray, bins: int = HIST_BINS) -> np.ndarray:
@@ -167,11 +204,14 @@ def batches(
     aug: Augment,
     weights: np.ndarray | None = None,
     loss_weights: bool = False,
+    throttle: bool = False,
 ) -> Iterator[tuple[np.ndarray, ...]]:
     """Yield augmented (x float32 [B, 3, 66, 200], y float32 [B]) until n_samples are drawn.
 
     `weights` are the chances of drawing each index (balancing); with `loss_weights`
-    each batch also carries its frames' loss weights, (x, y, w float32 [B]).
+    each batch also carries its frames' loss weights, (x, y, w float32 [B]); with
+    `throttle`, last, their throttle (which no augmentation changes: a mirrored or
+    shifted road asks for the same speed).
     """
     if len(indices) == 0:
         raise ValueError("no training frames")
@@ -188,8 +228,10 @@ def batches(
             pick = indices[np.minimum(np.searchsorted(cdf, rng.random(n)), len(indices) - 1)]
         x = data.images[pick].astype(np.float32)
         y = data.steering[pick].copy()
+        out = augment_batch(x, y, rng, aug)
         if loss_weights:
-            yield (*augment_batch(x, y, rng, aug), data.weights[pick])
-        else:
-            yield augment_batch(x, y, rng, aug)
+            out = (*out, data.weights[pick])
+        if throttle:
+            out = (*out, data.throttle[pick].copy())
+        yield out
         left -= n

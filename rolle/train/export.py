@@ -1,7 +1,9 @@
 """PilotNet to ONNX, proven equal to the torch model before the file is written.
 
 Opset 17, batch dimension dynamic: input float32 [N, 3, 66, 200] named `yuv`,
-output float32 [N, 1] named `steering`. The exported bytes are loaded in
+output float32 [N, 1] named `steering`, or for a PilotNet(outputs=2) [N, 2] named
+`steering_throttle` with metadata `rolle.outputs` = "steering,throttle" (the layout the
+car takes, rolle.pipeline.model.output_layout). The exported bytes are loaded in
 onnxruntime (the same runtime the car uses) and compared with torch on random
 frames; only if every output agrees within 1e-4 is the file written, atomically.
 A PilotNet is exported in its faster graph form (rolle.train.model.for_export), and
@@ -30,6 +32,16 @@ from rolle.train.model import PilotNet, for_export
 OPSET = 17
 TOLERANCE = 1e-4
 INPUT_NAME, OUTPUT_NAME = "yuv", "steering"
+OUTPUT_NAME_2 = "steering_throttle"
+OUTPUTS_META = {"rolle.outputs": "steering,throttle"}
+
+
+def _outputs(model: torch.nn.Module) -> int:
+    return int(getattr(model, "outputs", 1))
+
+
+def _output_name(model: torch.nn.Module) -> str:
+    return OUTPUT_NAME if _outputs(model) == 1 else OUTPUT_NAME_2
 
 
 class ExportError(RuntimeError):
@@ -53,6 +65,9 @@ def model_metadata(
 
 
 def to_onnx_bytes(model: torch.nn.Module, metadata: dict[str, str] | None = None) -> bytes:
+    name = _output_name(model)
+    if _outputs(model) == 2:
+        metadata = {**(metadata or {}), **OUTPUTS_META}
     model = for_export(model) if isinstance(model, PilotNet) else model.eval()
     example = torch.zeros(1, *INPUT_SHAPE)
     buf = io.BytesIO()
@@ -67,8 +82,8 @@ def to_onnx_bytes(model: torch.nn.Module, metadata: dict[str, str] | None = None
             dynamo=False,
             opset_version=OPSET,
             input_names=[INPUT_NAME],
-            output_names=[OUTPUT_NAME],
-            dynamic_axes={INPUT_NAME: {0: "N"}, OUTPUT_NAME: {0: "N"}},
+            output_names=[name],
+            dynamic_axes={INPUT_NAME: {0: "N"}, name: {0: "N"}},
         )
     proto = onnx.load_from_string(buf.getvalue())
     for key, value in (metadata or {}).items():
@@ -84,6 +99,7 @@ def max_difference(model: torch.nn.Module, onnx_bytes: bytes, seed: int = 0) -> 
     sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(seed)
     worst = 0.0
+    k, name = _outputs(model), _output_name(model)
     model = model.eval()
     for x in (
         np.zeros((1, *INPUT_SHAPE), np.float32),
@@ -92,9 +108,9 @@ def max_difference(model: torch.nn.Module, onnx_bytes: bytes, seed: int = 0) -> 
     ):
         with torch.no_grad():
             want = model(torch.from_numpy(x)).numpy()
-        (got,) = sess.run([OUTPUT_NAME], {INPUT_NAME: x})
-        if got.shape != (len(x), 1):
-            raise ExportError(f"ONNX output shape {list(got.shape)}, expected [{len(x)}, 1]")
+        (got,) = sess.run([name], {INPUT_NAME: x})
+        if got.shape != (len(x), k):
+            raise ExportError(f"ONNX output shape {list(got.shape)}, expected [{len(x)}, {k}]")
         worst = max(worst, float(np.max(np.abs(got - want))))
     return worst
 
@@ -125,8 +141,10 @@ def read_weights(path: str | os.PathLike) -> dict[str, torch.Tensor] | None:
 
 
 def _weights(proto: onnx.ModelProto) -> dict[str, torch.Tensor] | None:
-    want = PilotNet().state_dict()
     found = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
+    last = found.get("head.7.bias")
+    outputs = 2 if last is not None and last.shape == (2,) else 1
+    want = PilotNet(outputs).state_dict()
     if set(want) - set(found) or any(found[k].shape != tuple(v.shape) for k, v in want.items()):
         return None
     return {k: torch.from_numpy(found[k].copy()) for k in want}
@@ -145,7 +163,7 @@ def reexport(src: str | os.PathLike, dst: str | os.PathLike) -> float:
     weights = None if proto is None else _weights(proto)
     if weights is None:
         raise ValueError(f"{src} is not a PilotNet that rolle train wrote")
-    model = PilotNet()
+    model = PilotNet(len(weights["head.7.bias"]))
     model.load_state_dict(weights)
     export_onnx(model, dst, {p.key: p.value for p in proto.metadata_props})
     return max_difference(model, data)

@@ -3,10 +3,11 @@
 Input: the YUV planes of a 66x200 frame, values 0..255, as made by
 `rolle.pipeline.preprocess`. Normalisation is a fixed layer inside the model, so
 the car feeds the same bytes it trained on. Five convolutions, then fully
-connected 100, 50, 10, 1: 252,219 parameters.
+connected 100, 50, 10, 1: 252,219 parameters. `PilotNet(outputs=2)` ends in 2 instead
+(steering, throttle: 252,230 parameters), the model that chooses its speed.
 
 Training fits the raw output (an unbounded regression keeps gradients alive at
-full lock); in eval mode, and so in the exported ONNX, the output is clamped to
+full lock); in eval mode, and so in the exported ONNX, every output is clamped to
 [-1, 1]. The clamp adds no parameters.
 
 The exported graph computes the same function in a form onnxruntime runs faster
@@ -29,8 +30,13 @@ WIDE_ELUS = (1, 3)  # indices in PilotNet.features
 
 
 class PilotNet(nn.Module):
-    def __init__(self) -> None:
+    def __init__(self, outputs: int = 1) -> None:
         super().__init__()
+        if outputs not in (1, 2):
+            raise ValueError(
+                f"PilotNet predicts steering (1) or steering and throttle (2), not {outputs}"
+            )
+        self.outputs = outputs
         self.features = nn.Sequential(
             nn.Conv2d(3, 24, 5, stride=2),
             nn.ELU(),
@@ -51,7 +57,7 @@ class PilotNet(nn.Module):
             nn.ELU(),
             nn.Linear(50, 10),
             nn.ELU(),
-            nn.Linear(10, 1),
+            nn.Linear(10, outputs),
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

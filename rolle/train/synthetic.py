@@ -45,15 +45,19 @@ def write_road_run(
     run_id: str | None = None,
     mode: str = "manual",
     bias: float = 0.0,
+    varying_throttle: bool = False,
 ) -> RunWriter:
-    """Record a run of `frames` synthetic frames with smoothly varying steering; returns the closed writer."""
+    """Record a run of `frames` synthetic frames with smoothly varying steering; returns the
+    closed writer. The throttle is 0.3, or with `varying_throttle` slower the sharper the
+    curve (0.8 straight ahead, 0.2 at full lock), as a driver who knows the grip would."""
     rng = np.random.default_rng(seed)
     writer = RunWriter.create(data_dir, run_meta(Config(), "synthetic"), fsync=False, run_id=run_id)
     t0 = 1_700_000_000.0 + seed * 10_000
     phase = rng.uniform(0, 2 * np.pi)
     for i in range(frames):
         s = float(np.clip(0.8 * np.sin(phase + i / (fps * 2.0)) + bias, -1.0, 1.0))
-        writer.write(t0 + i / fps, road_frame(s, rng), s, 0.3, mode)
+        thr = 0.8 - 0.6 * abs(s) if varying_throttle else 0.3
+        writer.write(t0 + i / fps, road_frame(s, rng), s, thr, mode)
     writer.close()
     return writer
 
