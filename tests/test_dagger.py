@@ -216,3 +216,24 @@ def test_bad_input_is_one_line_and_exit_2_with_nothing_written(
     assert len(err) == 1 and err[0].startswith("rolle dagger: error: "), err
     assert message in err[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_a_two_output_start_model_trains_two_output_rounds_on_the_experts_throttle(tmp_path):
+    from rolle.pipeline.model import validate_model
+    from rolle.train.dagger import TrainSettings, run_dagger
+
+    torch.manual_seed(0)
+    start = tmp_path / "both.onnx"
+    fast = PilotNet(outputs=2).eval()
+    with torch.no_grad():  # an untrained model that asks for full throttle: the car moves
+        fast.head[7].bias[1] = 2.0
+    export_onnx(fast, start, {"rolle.preprocess.crop_top": "0.2"})
+    cfg = Config().replace(autopilot={"throttle": 1.0}, throttle={"max_forward": 1.0})
+    settings = TrainSettings(epochs=1, samples_per_epoch=200, outputs=2)
+    out = tmp_path / "out.onnx"
+    (line,) = run_dagger(cfg, ["sbend"], str(start), 1, out, seconds=ROUND_S, settings=settings)
+    assert validate_model(out).outputs == ("steering", "throttle")
+    with open_run(line["runs"][0]) as r:
+        throttle = np.array([s.throttle for s in r.samples])
+    # the grip-aware expert's throttle labels every row, and it varies with the road
+    assert throttle.min() >= 0.0 and throttle.max() <= 1.0 and throttle.std() > 0.02

@@ -12,7 +12,10 @@ One round:
    `rolle eval`. Each round drives a fresh world (seed below 1000, drawn from `--seed`)
    from a random start.
 2. **Label.** Every frame is labelled with the expert's clean steering for the state it
-   shows (pure pursuit on the true centreline, as `rolle collect` labels).
+   shows (pure pursuit on the true centreline, as `rolle collect` labels) and with the
+   throttle of its grip-aware speed profile (the `throttle` column). A start model that
+   predicts throttle drives with its own under the cap and rise rate the car applies
+   (rolle.car.throttle), and every round trains a model of the same kind.
 3. **Take over** (the `Supervisor` below): when the car, holding its present course for
    `TakeoverRule.horizon_s`, would have its centre beyond `edge_share` of the way from the
    centreline to the path's edge, the expert takes the wheel (one intervention); it hands
@@ -139,10 +142,11 @@ def drive(
     Returns the run's run.json contents plus "path", "modes" (every recorded frame's mode,
     in order) and the drive's figures under "sim".
     """
-    from rolle.pipeline.model import SteeringModel, autopilot_steering
+    from rolle.car.throttle import model_throttle
+    from rolle.pipeline.model import SteeringModel, autopilot_prediction
     from rolle.sim.collect import RecordedDrive
     from rolle.sim.evaluate import autonomy
-    from rolle.sim.expert import PurePursuit
+    from rolle.sim.scoring import ExpertDriver
     from rolle.sim.track import load_track
 
     rule = rule or TakeoverRule()
@@ -151,7 +155,7 @@ def drive(
     crop = model.trained_preprocess or cfg.preprocess
     drive = RecordedDrive(cfg, track, "dagger", seed=world_seed, start_index=start_index)
     sim = drive.sim
-    expert = PurePursuit(sim.track, sim.car.p)
+    expert = ExpertDriver(sim, cfg)  # its steering and its grip-aware throttle: both labels
     supervisor = Supervisor(sim, rule)
     writer = drive.start(
         data_dir,
@@ -161,25 +165,36 @@ def drive(
             "driver": "dagger",
             "model": Path(model_path).name,
             "round": round_no,
-            "labels": "expert",  # every row's steering, autonomous rows' too
+            "labels": "expert",  # every row's steering and throttle, autonomous rows' too
             "takeover_rule": asdict(rule),
             "randomize": cfg.sim.randomize,
         },
     )
-    thr = cfg.autopilot.throttle
+    cap, dt = cfg.autopilot.throttle, 1.0 / cfg.camera.fps
     modes: list[str] = []
-    now = {}
+    now = {"thr": 0.0}
 
     def decide(frame):
-        now["label"] = expert.steering(sim.car.s)
-        now["predicted"] = autopilot_steering(model, frame.image, crop)
+        now["label"], now["label_thr"] = expert.decide()
+        now["predicted"], predicted_thr = autopilot_prediction(model, frame.image, crop)
         now["mode"] = "takeover" if supervisor.expert_drives() else "autonomous"
-        command = now["label"] if now["mode"] == "takeover" else now["predicted"]
-        return command, thr
+        if now["mode"] == "takeover":
+            now["thr"] = 0.0  # the model's throttle rises afresh when it drives again
+            return now["label"], now["label_thr"]
+        if predicted_thr is not None:  # as the car drives it (rolle.car.throttle)
+            now["thr"] = model_throttle(
+                predicted_thr,
+                previous=now["thr"],
+                dt_s=dt,
+                cap=cap,
+                rise_per_s=cfg.autopilot.throttle_rise_per_s,
+            )
+            return now["predicted"], now["thr"]
+        return now["predicted"], cap
 
-    def record(frame, _command, throttle_value):
+    def record(frame, _command, _throttle_value):
         writer.write(
-            frame.t, frame.image, now["label"], throttle_value, now["mode"], now["predicted"]
+            frame.t, frame.image, now["label"], now["label_thr"], now["mode"], now["predicted"]
         )
         modes.append(now["mode"])
 
@@ -210,6 +225,7 @@ class TrainSettings:
     # takeover runs (autonomous rows left out): HG-DAgger, the loop a student runs on the car.
     only_takeovers: bool = False
     warm_start: bool = False
+    outputs: int = 1  # 2: steering and throttle (rolle dagger takes the start model's kind)
 
 
 def _concat(a, b):
@@ -225,6 +241,7 @@ def _concat(a, b):
         timestamps=np.concatenate([a.timestamps, b.timestamps]),
         sources=a.sources + b.sources,
         weights=np.concatenate([a.weights, b.weights]),
+        throttle=np.concatenate([a.throttle, b.throttle]),
     )
 
 
@@ -239,6 +256,7 @@ def train_round(data, settings: TrainSettings, seed: int, init: dict | None = No
         batch=settings.batch,
         val_split=settings.val_split,
         seed=seed,
+        outputs=settings.outputs,
     )
     return trainer.train(data, s, init=init)
 
@@ -459,7 +477,7 @@ def dagger_command(args) -> int:
     cfg = load(args.config)
     for t in args.track:
         load_track(t)
-    validate_model(args.model, threads=cfg.autopilot.threads)
+    start = validate_model(args.model, threads=cfg.autopilot.threads)
     if not str(args.out).endswith(".onnx"):
         raise UserError(f"--out {args.out}: the model file must end in .onnx")
     _require_training_extra()
@@ -475,6 +493,7 @@ def dagger_command(args) -> int:
         lr=args.lr,
         takeover_weight=args.takeover_weight,
         only_takeovers=args.only_takeovers,
+        outputs=len(start.outputs),
     )
 
     def emit(line: dict) -> None:

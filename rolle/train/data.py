@@ -135,8 +135,9 @@ def load_dataset(
             if s.mode == "takeover":
                 weights[i] = takeover_weight
         for ri, run in enumerate(runs):
-            if (run.meta.get("sim") or {}).get("driver") == "expert":
-                continue  # the speed profile's own throttle: nothing to smooth
+            sim = run.meta.get("sim") if isinstance(run.meta.get("sim"), dict) else {}
+            if sim.get("driver") == "expert" or sim.get("labels") == "expert":
+                continue  # the simulator expert's speed profile: nothing to smooth
             mine = np.flatnonzero(run_ids == ri)
             throttle[mine] = smooth_throttle(stamps[mine], throttle[mine], throttle_smooth_s)
 
