@@ -35,21 +35,24 @@ class Predictions:
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
-        self._values: dict[int, float | None] = {}
+        self._values: dict[int, tuple[float | None, float | None]] = {}
         self._done_upto = -1  # every frame up to here has its prediction or was skipped
 
-    def put(self, index: int, value: float | None) -> None:
+    def put(self, index: int, value: float | None, throttle: float | None = None) -> None:
         with self._cond:
-            self._values[index] = value
+            self._values[index] = (value, throttle)
             self._done_upto = max(self._done_upto, index)
             self._cond.notify_all()
 
-    def take(self, index: int, timeout: float = PREDICTION_WAIT_S) -> float | None:
+    def take(
+        self, index: int, timeout: float = PREDICTION_WAIT_S
+    ) -> tuple[float | None, float | None]:
+        """(steering, throttle) the model predicted for frame `index`, (None, None) without."""
         with self._cond:
             self._cond.wait_for(lambda: self._done_upto >= index, timeout)
             for old in [k for k in self._values if k < index]:
                 del self._values[old]  # frames this run never recorded
-            return self._values.pop(index, None)
+            return self._values.pop(index, (None, None))
 
 
 class Recorder:
@@ -144,7 +147,7 @@ class Recorder:
         """The model's steering for frame `index` (None: no prediction for it), and its
         throttle (None: a steering-only model)."""
         if self._predictions is not None:
-            self._predictions.put(index, value)
+            self._predictions.put(index, value, throttle)
 
     def note(self, key: str, item: dict) -> None:
         """Appends `item` to the run.json list `key` (autonomy sessions, laps) of the run."""
@@ -198,8 +201,8 @@ class Recorder:
                     writer.update_meta({key: notes[key]})
                     continue
                 _, index, t, image, steering, throttle, mode, expect = item
-                predicted = predictions.take(index) if expect else None
-                writer.write(t, image, steering, throttle, mode, predicted)
+                predicted, thr = predictions.take(index) if expect else (None, None)
+                writer.write(t, image, steering, throttle, mode, predicted, thr)
         except Exception as exc:  # a full disk, a pulled USB stick: stop recording, keep the car
             log.error("recording %s failed: %s", writer.id, exc)
             if self.active and self.run_id == writer.id:

@@ -27,6 +27,7 @@ from rolle.pipeline.model import (
     validate_isolated,
     validate_model,
 )
+from rolle.pipeline.runreader import open_run
 from rolle.sandbox.client import Limits, SandboxedModel
 from rolle.sandbox.scoring import ScoringModel
 
@@ -181,11 +182,22 @@ async def test_a_two_output_model_drives_with_its_throttle_under_the_cap(start_d
         status = await d.status()
         assert status["predicted_throttle"] == pytest.approx(0.2, abs=1e-6)
         # the cap lowered under the model's throttle: the cap drives
+        await ws.send_json({"type": "record", "on": True})
+        run_id = (await next_json(ws, "recording"))["run"]
         await ws.send_json({"type": "autopilot", "throttle": 0.1})
         await wait_until(lambda: abs(throttle_of(d, throttle_us(d)) - 0.1) < 0.01)
+        await asyncio.sleep(0.3)
+        await ws.send_json({"type": "record", "on": False})
+        await next_json(ws, "recording")
+        await wait_until(lambda: not d.daemon.recorder.busy(run_id), timeout=10)
         stop.set()
         await alive
         await ws.close()
+    # the recording carries what the model asked for, beside what drove (the cap)
+    with open_run(d.daemon.data_dir / "runs" / run_id) as run:
+        rows = [s for s in run.samples if s.mode == "autonomous"]
+    assert rows and all(s.predicted_throttle == pytest.approx(0.2) for s in rows)
+    assert rows[-1].throttle == pytest.approx(0.1)
 
 
 async def test_a_model_throttle_over_the_cap_drives_at_the_cap_and_never_reverses(

@@ -28,7 +28,8 @@ from rolle.pipeline.runreader import CSV_HEADER, RunError, open_run
 from rolle.pipeline.runwriter import RunWriter, run_meta
 from rolle.recording import Recorder
 
-HEADER = "frame,timestamp,image,steering,throttle,mode,predicted"
+HEADER = "frame,timestamp,image,steering,throttle,mode,predicted,predicted_throttle"
+HEADER_V2 = "frame,timestamp,image,steering,throttle,mode,predicted"  # before predicted_throttle
 HEADER_V1 = "frame,timestamp,image,steering,throttle,mode"  # runs recorded before `predicted`
 
 
@@ -321,15 +322,15 @@ def test_interrupted_run_is_recovered_and_readable(tmp_path):
     [
         ("", "driving_log.csv is empty"),
         ("a,b,c\n", "header is"),
-        (HEADER + "\n", "the run has no frames"),
+        (HEADER_V2 + "\n", "the run has no frames"),
         (HEADER_V1 + "\n0,1.0,images/000000.jpg,nan,0,manual\n", "steering is nan"),
-        (HEADER + "\n0,1.0,images/000000.jpg,0.1,0,manual,nan\n", "predicted is nan"),
-        (HEADER + "\n0,1.0,images/000000.jpg,0.1,0,manual\n", "has 6 fields, expected 7"),
+        (HEADER_V2 + "\n0,1.0,images/000000.jpg,0.1,0,manual,nan\n", "predicted is nan"),
+        (HEADER_V2 + "\n0,1.0,images/000000.jpg,0.1,0,manual\n", "has 6 fields, expected 7"),
         (
             HEADER_V1 + "\n0,1.0,images/000000.jpg,0.1,0,manual\n",
             "image images/000000.jpg is missing",
         ),
-        (HEADER + "\n0,1.0,../../etc/passwd,0.1,0,manual,\n", "leaves the run folder"),
+        (HEADER_V2 + "\n0,1.0,../../etc/passwd,0.1,0,manual,\n", "leaves the run folder"),
     ],
 )
 def test_bad_runs_get_clear_errors(tmp_path, content, message):

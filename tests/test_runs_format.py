@@ -17,6 +17,7 @@ from rolle.pipeline.replay import ReplayCamera
 from rolle.pipeline.runreader import CSV_HEADER, CSV_HEADER_V1, MODES, RunError, open_run
 from rolle.pipeline.runwriter import RunWriter, run_meta
 
+V3 = "frame,timestamp,image,steering,throttle,mode,predicted,predicted_throttle"
 V2 = "frame,timestamp,image,steering,throttle,mode,predicted"
 V1 = "frame,timestamp,image,steering,throttle,mode"
 
@@ -31,23 +32,67 @@ def _write(tmp_path: Path, rows) -> Path:
     return w.path
 
 
-def to_v1(run_dir: Path) -> Path:
-    """Rewrite a run's log the way RollE wrote it before the `predicted` column existed."""
+def to_v1(run_dir: Path, columns: int = 6) -> Path:
+    """Rewrite a run's log the way RollE wrote it before the `predicted` column existed
+    (with `columns` 7: before `predicted_throttle`)."""
     log = run_dir / "driving_log.csv"
     with open(log, newline="") as f:
         rows = list(csv.reader(f))
     assert rows[0] == CSV_HEADER
     with open(log, "w", newline="") as f:
-        csv.writer(f, lineterminator="\n").writerows(r[:6] for r in rows)
+        csv.writer(f, lineterminator="\n").writerows(r[:columns] for r in rows)
     return run_dir
 
 
+def to_v2(run_dir: Path) -> Path:
+    return to_v1(run_dir, columns=7)
+
+
 def test_writer_writes_the_predicted_column_with_six_decimals_or_empty(tmp_path):
+    # Since issue 21 the header ends in predicted_throttle (empty here: no throttle model).
     run_dir = _write(tmp_path, [(0.1, "manual", None), (0.2, "autonomous", 0.123456789)])
     lines = (run_dir / "driving_log.csv").read_text().splitlines()
-    assert lines[0] == V2
-    assert lines[1].endswith(",manual,")
-    assert lines[2].endswith(",autonomous,0.123457")
+    assert lines[0] == V3
+    assert lines[1].endswith(",manual,,")
+    assert lines[2].endswith(",autonomous,0.123457,")
+
+
+def test_writer_appends_the_models_throttle_after_predicted(tmp_path):
+    w = RunWriter.create(tmp_path, run_meta(Config(), "test"), fsync=False, run_id="r")
+    img = np.full((24, 32, 3), 90, np.uint8)
+    w.write(1000.0, img, 0.1, 0.25, "autonomous", predicted=0.1, predicted_throttle=0.7654321)
+    w.write(1000.05, img, 0.1, 0.25, "autonomous", predicted=0.1, predicted_throttle=float("nan"))
+    w.close()
+    lines = (w.path / "driving_log.csv").read_text().splitlines()
+    assert lines[1].endswith(",autonomous,0.100000,0.765432")
+    assert lines[2].endswith(",autonomous,0.100000,")  # not finite: empty, the run stays readable
+    with open_run(w.path) as run:
+        assert [s.predicted_throttle for s in run.samples] == [0.765432, None]
+
+
+def test_a_seven_column_run_from_before_reads_with_no_predicted_throttle(tmp_path):
+    run_dir = to_v2(_write(tmp_path, [(0.1, "autonomous", 0.2), (0.4, "manual", None)]))
+    assert (run_dir / "driving_log.csv").read_text().splitlines()[0] == V2
+    with open_run(run_dir) as run:
+        assert [s.predicted for s in run.samples] == [0.2, None]
+        assert all(s.predicted_throttle is None for s in run.samples)
+    assert detect_format(run_dir) == "rolle"
+    info = runstore.details(tmp_path, run_dir.name)
+    assert info["predicted_frames"] == 1
+
+
+@pytest.mark.parametrize(
+    ("row", "message"),
+    [
+        ("0,1.0,images/000000.jpg,0.1,0,autonomous,0.1,abc", "non-numeric field"),
+        ("0,1.0,images/000000.jpg,0.1,0,autonomous,0.1,nan", "predicted_throttle is nan"),
+        ("0,1.0,images/000000.jpg,0.1,0,autonomous,0.1", "has 7 fields, expected 8"),
+    ],
+)
+def test_a_bad_predicted_throttle_field_names_the_line(tmp_path, row, message):
+    (tmp_path / "driving_log.csv").write_text(f"{V3}\n{row}\n")
+    with pytest.raises(RunError, match=f"line 2.*{message}|line 2 {message}"):
+        open_run(tmp_path, check_images=False)
 
 
 def test_takeover_rows_and_predictions_read_back_as_samples(tmp_path):
@@ -127,7 +172,9 @@ def test_a_bad_predicted_field_names_the_line(tmp_path, row, message):
 
 def test_a_wrong_header_error_names_both_accepted_headers(tmp_path):
     (tmp_path / "driving_log.csv").write_text("frame,t,image\n")
-    with pytest.raises(RunError, match="expected 'frame,.*,predicted'.*older runs.*mode'"):
+    with pytest.raises(
+        RunError, match="expected 'frame,.*,predicted_throttle'.*older runs.*,predicted' or .*mode'"
+    ):
         open_run(tmp_path)
 
 

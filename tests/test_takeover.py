@@ -171,8 +171,10 @@ async def test_recorded_rows_say_manual_autonomous_or_takeover_and_carry_the_pre
     with open(run / "driving_log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert list(rows[0]) == [
-        "frame", "timestamp", "image", "steering", "throttle", "mode", "predicted"
+        "frame", "timestamp", "image", "steering", "throttle", "mode", "predicted",
+        "predicted_throttle",  # issue 21 appended it: empty for the shipped steering-only model
     ]  # fmt: skip
+    assert all(r["predicted_throttle"] == "" for r in rows)
     modes = [r["mode"] for r in rows]
     assert {"manual", "autonomous", "takeover"} <= set(modes)
     # Takeover rows hold what the pilot commanded; every row the model saw has its prediction.

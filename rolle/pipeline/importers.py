@@ -30,6 +30,7 @@ from pathlib import Path, PurePosixPath
 from rolle.pipeline.runreader import (
     CSV_HEADER,
     CSV_HEADER_V1,
+    CSV_HEADER_V2,
     Run,
     RunError,
     Sample,
@@ -122,7 +123,7 @@ def _detect(files: _Files) -> str:
             return "rolle"  # open_run names an empty log or a wrong header precisely
         if len(fields) == len(UDACITY_COLUMNS):
             return "udacity"
-        if len(fields) in (len(CSV_HEADER), len(CSV_HEADER_V1)):
+        if len(fields) in (len(CSV_HEADER), len(CSV_HEADER_V2), len(CSV_HEADER_V1)):
             return "rolle"
         raise RunError(
             f"{files.path}: driving_log.csv starts with {len(fields)} columns: neither a RollE run "

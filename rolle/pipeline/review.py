@@ -164,6 +164,8 @@ def _as_log(key: tuple[int, int], c: Columns, error: str | None, gate) -> RunLog
     }
     if c.predicted is not None and any(v is not None for v in c.predicted):
         columns["predicted"] = c.predicted
+    if c.predicted_throttle is not None and any(v is not None for v in c.predicted_throttle):
+        columns["predicted_throttle"] = c.predicted_throttle
     fields = [f"{json.dumps(k)}:{_json_array(v, gate)}" for k, v in columns.items()]
     if error:
         fields.append(f'"error":{json.dumps(error)}')

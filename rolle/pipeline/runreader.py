@@ -22,10 +22,21 @@ from rolle.errors import UserError
 if TYPE_CHECKING:
     import numpy as np
 
-CSV_HEADER = ["frame", "timestamp", "image", "steering", "throttle", "mode", "predicted"]
+CSV_HEADER = [
+    "frame",
+    "timestamp",
+    "image",
+    "steering",
+    "throttle",
+    "mode",
+    "predicted",
+    "predicted_throttle",
+]
 # Runs recorded before the `predicted` column: read alike, with `predicted` None.
 CSV_HEADER_V1 = CSV_HEADER[:6]
-HEADERS = (CSV_HEADER, CSV_HEADER_V1)
+# Runs recorded before the `predicted_throttle` column: read alike, with it None.
+CSV_HEADER_V2 = CSV_HEADER[:7]
+HEADERS = (CSV_HEADER, CSV_HEADER_V2, CSV_HEADER_V1)
 # `takeover`: autonomous mode with the pilot's hands on the wheel; its labels are a person's.
 MODES = ("manual", "autonomous", "takeover")
 
@@ -43,6 +54,7 @@ class Sample:
     throttle: float
     mode: str
     predicted: float | None = None  # the model's steering for this frame, if a model ran
+    predicted_throttle: float | None = None  # its throttle, if the model predicts one
 
 
 @dataclass
@@ -135,6 +147,7 @@ class Columns:
     throttle: list[float]
     mode: list[str]
     predicted: list[float | None] | None  # None: a six-column run from before the column
+    predicted_throttle: list[float | None] | None = None  # None: a run from before the column
 
     def __len__(self) -> int:
         return len(self.frame)
@@ -154,7 +167,7 @@ def _header_and_lines(text: str, source: str) -> tuple[list[str], list[str]]:
     if header not in HEADERS:
         raise RunError(
             f"{source}: driving_log.csv header is {','.join(header)!r}, expected {','.join(CSV_HEADER)!r}"
-            f" (or, from older runs, {','.join(CSV_HEADER_V1)!r})"
+            f" (or, from older runs, {','.join(CSV_HEADER_V2)!r} or {','.join(CSV_HEADER_V1)!r})"
         )
     return header, lines[1:]
 
@@ -203,8 +216,13 @@ def parse_columns(
     names = ("frame", "timestamp", "image", "steering", "throttle", "mode")
     joined = {n: list(chain(getattr(p, n) for p in parts)) for n in names}
     six_columns = parts[0].predicted is None
+    seven_columns = parts[0].predicted_throttle is None
     return Columns(
-        **joined, predicted=None if six_columns else list(chain(p.predicted for p in parts))
+        **joined,
+        predicted=None if six_columns else list(chain(p.predicted for p in parts)),
+        predicted_throttle=None
+        if seven_columns
+        else list(chain(p.predicted_throttle for p in parts)),
     )
 
 
@@ -215,16 +233,19 @@ def _parse_slice(header: list[str], lines: list[str], first: int, source: str) -
         cols = _columns(lines, width)
         frame = list(map(int, cols[0]))
         ts, steering, throttle = (list(map(float, cols[k])) for k in (1, 3, 4))
-        predicted = None
-        if width == len(CSV_HEADER):
+        predicted = predicted_throttle = None
+        if width >= len(CSV_HEADER_V2):
             predicted = [float(v) if v != "" else None for v in cols[6]]
+        if width == len(CSV_HEADER):
+            predicted_throttle = [float(v) if v != "" else None for v in cols[7]]
         isfinite = math.isfinite
         if not (
             all(map(isfinite, ts)) and all(map(isfinite, steering)) and all(map(isfinite, throttle))
         ):
             raise _Slow
-        if predicted is not None and not all(isfinite(v) for v in predicted if v is not None):
-            raise _Slow
+        for optional in (predicted, predicted_throttle):
+            if optional is not None and not all(isfinite(v) for v in optional if v is not None):
+                raise _Slow
         if frame and not (
             -1.0 <= min(steering) <= max(steering) <= 1.0
             and -1.0 <= min(throttle) <= max(throttle) <= 1.0
@@ -237,22 +258,26 @@ def _parse_slice(header: list[str], lines: list[str], first: int, source: str) -
         # raises, naming the line
         _check_rows(header, list(csv.reader(lines)), source, first_line=first + 2)
         raise AssertionError("a column check failed that no row check explains") from None
-    return Columns(frame, ts, images, steering, throttle, list(cols[5]), predicted)
+    return Columns(
+        frame, ts, images, steering, throttle, list(cols[5]), predicted, predicted_throttle
+    )
 
 
 def parse_log(text: str, source: str, gate: Callable[[], None] | None = None) -> list[Sample]:
     """Parse driving_log.csv (either header) into samples; see parse_columns."""
     c = parse_columns(text, source, gate)
     predicted = c.predicted if c.predicted is not None else itertools.repeat(None)
+    thr = c.predicted_throttle if c.predicted_throttle is not None else itertools.repeat(None)
     return list(
-        map(Sample, c.frame, c.timestamp, c.image, c.steering, c.throttle, c.mode, predicted)
+        map(Sample, c.frame, c.timestamp, c.image, c.steering, c.throttle, c.mode, predicted, thr)
     )
 
 
 def _check_rows(header: list[str], rows: list[list[str]], source: str, first_line: int = 2) -> None:
     """Row by row, the first bad row as a RunError with its line number."""
     width = len(header)
-    has_predicted = width == len(CSV_HEADER)
+    has_predicted = width >= len(CSV_HEADER_V2)
+    has_thr = width == len(CSV_HEADER)
     isfinite = math.isfinite
     for lineno, row in enumerate(rows, start=first_line):
         if not row:
@@ -265,17 +290,18 @@ def _check_rows(header: list[str], rows: list[list[str]], source: str, first_lin
             int(row[0])
             ts, steering, throttle = float(row[1]), float(row[3]), float(row[4])
             predicted = float(row[6]) if has_predicted and row[6] != "" else None
+            thr = float(row[7]) if has_thr and row[7] != "" else None
         except ValueError:
             raise RunError(
                 f"{source}: driving_log.csv line {lineno} has a non-numeric field"
             ) from None
-        if not (isfinite(ts) and isfinite(steering) and isfinite(throttle)) or (
-            predicted is not None and not isfinite(predicted)
+        if not (isfinite(ts) and isfinite(steering) and isfinite(throttle)) or any(
+            v is not None and not isfinite(v) for v in (predicted, thr)
         ):
-            names = ("timestamp", "steering", "throttle", "predicted")
+            names = ("timestamp", "steering", "throttle", "predicted", "predicted_throttle")
             name, v = next(
                 (n, v)
-                for n, v in zip(names, (ts, steering, throttle, predicted), strict=True)
+                for n, v in zip(names, (ts, steering, throttle, predicted, thr), strict=True)
                 if v is not None and not isfinite(v)
             )
             raise RunError(

@@ -170,18 +170,22 @@ class RunWriter:
         throttle: float,
         mode: str,
         predicted: float | None = None,
+        predicted_throttle: float | None = None,
     ) -> int:
         """Encode and store one frame, then queue its row. Returns the run's frame number.
 
         `mode` is manual, autonomous or takeover; `predicted` is the model's steering for
-        this frame (None without a model: the column stays empty).
+        this frame (None without a model: the column stays empty), `predicted_throttle`
+        its throttle (None for a steering-only model).
         """
         import cv2  # here: what only reads runs (rolle.readers' process) never loads OpenCV
 
         ok, jpg = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         if not ok:
             raise OSError("JPEG encoding failed")
-        return self.write_jpeg(timestamp, jpg.tobytes(), steering, throttle, mode, predicted)
+        return self.write_jpeg(
+            timestamp, jpg.tobytes(), steering, throttle, mode, predicted, predicted_throttle
+        )
 
     def write_jpeg(
         self,
@@ -191,6 +195,7 @@ class RunWriter:
         throttle: float,
         mode: str,
         predicted: float | None = None,
+        predicted_throttle: float | None = None,
     ) -> int:
         frame = self.frames
         name = self.image_name(frame)
@@ -213,7 +218,8 @@ class RunWriter:
                 f"{throttle:.6f}",
                 mode,
                 # A reader refuses a non-finite number: an unusable prediction stays empty.
-                f"{predicted:.6f}" if predicted is not None and math.isfinite(predicted) else "",
+                _optional(predicted),
+                _optional(predicted_throttle),
             ]
         )
         self.frames += 1
@@ -308,3 +314,9 @@ class RunWriter:
             write_json_atomic(self.path / "run.json", self.meta)
         except OSError:
             pass
+
+
+def _optional(value: float | None) -> str:
+    """A prediction's field: 6 decimals, empty without one. A reader refuses a non-finite
+    number, so an unusable prediction stays empty too."""
+    return f"{value:.6f}" if value is not None and math.isfinite(value) else ""

@@ -176,7 +176,8 @@ def drive(
 
     def decide(frame):
         now["label"], now["label_thr"] = expert.decide()
-        now["predicted"], predicted_thr = autopilot_prediction(model, frame.image, crop)
+        now["predicted"], now["predicted_thr"] = autopilot_prediction(model, frame.image, crop)
+        predicted_thr = now["predicted_thr"]
         now["mode"] = "takeover" if supervisor.expert_drives() else "autonomous"
         if now["mode"] == "takeover":
             now["thr"] = 0.0  # the model's throttle rises afresh when it drives again
@@ -194,7 +195,13 @@ def drive(
 
     def record(frame, _command, _throttle_value):
         writer.write(
-            frame.t, frame.image, now["label"], now["label_thr"], now["mode"], now["predicted"]
+            frame.t,
+            frame.image,
+            now["label"],
+            now["label_thr"],
+            now["mode"],
+            now["predicted"],
+            now["predicted_thr"],
         )
         modes.append(now["mode"])
 
