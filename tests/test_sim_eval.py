@@ -27,6 +27,8 @@ KEYS = [
     "lap_times_s",
     "best_lap_s",
     "wrong_way_s",
+    "mean_speed_m_s",  # issue 21 appended these two
+    "max_speed_m_s",
 ]
 
 
@@ -199,3 +201,18 @@ def test_help_lists_the_shipped_tracks_and_every_options_default(capsys, command
     for action in sub._actions:
         if action.dest != "help":
             assert "default" in (action.help or ""), action.dest
+
+
+def test_a_throttle_model_capped_at_0_3_is_never_faster_than_a_constant_0_3(tmp_path):
+    from browser_helpers import tiny_model
+
+    cfg = Config().replace(autopilot={"throttle": 0.3}, throttle={"max_forward": 1.0})
+    eager = tiny_model(tmp_path / "eager.onnx", 0.0, throttle=1.0)  # asks for full throttle
+    constant = tiny_model(tmp_path / "constant.onnx", 0.0)
+    capped = evaluate(cfg, "oval", 8.0, model=str(eager)).to_dict()
+    steady = evaluate(cfg, "oval", 8.0, model=str(constant)).to_dict()
+    assert capped["max_speed_m_s"] > 0.5
+    assert capped["max_speed_m_s"] <= steady["max_speed_m_s"] * 1.05
+    # uncapped, the same model is faster: its own throttle drives
+    fast = evaluate(cfg.replace(autopilot={"throttle": 1.0}), "oval", 8.0, model=str(eager))
+    assert fast.max_speed_m_s > 1.5 * capped["max_speed_m_s"]

@@ -277,7 +277,10 @@ def autopilot_prediction(
 ) -> tuple[float, float | None]:
     """`autopilot_steering`, with the model's throttle (None for a steering-only model)."""
     cfg = getattr(model, "trained_preprocess", None) or preprocess_cfg
-    return model.predict_both(preprocess(upright_bgr, cfg))
+    x = preprocess(upright_bgr, cfg)
+    if not hasattr(model, "predict_both"):  # any steering model: `predict` alone
+        return model.predict(x), None
+    return model.predict_both(x)
 
 
 # -- validation in a separate, killable process --

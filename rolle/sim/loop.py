@@ -61,10 +61,16 @@ class LoopStats:
     abs_cte_sum: float = 0.0
     max_lateral_accel: float = 0.0
     seconds: float = 0.0
+    speed_sum: float = 0.0  # the car's speed at each frame's end, m/s
+    max_speed: float = 0.0
 
     @property
     def mean_abs_cte(self) -> float:
         return self.abs_cte_sum / max(1, self.frames)
+
+    @property
+    def mean_speed(self) -> float:
+        return self.speed_sum / max(1, self.frames)
 
 
 Decide = Callable[[Frame | None], tuple[float, float]]
@@ -147,6 +153,9 @@ class ClosedLoop:
         sim.step(t_end - sim.t)
         st.frames += 1
         st.abs_cte_sum += abs(sim.cte)
+        speed = abs(sim.car.s.speed)
+        st.speed_sum += speed
+        st.max_speed = max(st.max_speed, speed)
         if sim.interventions == n0:
             # The body's lateral acceleration over the frame, from its change of velocity.
             v1 = sim.car.cg_velocity()

@@ -39,6 +39,8 @@ class Result:
     lap_times_s: list[float] = field(default_factory=list)
     best_lap_s: float | None = None
     wrong_way_s: float = 0.0  # seconds the car went against the track (laps.py)
+    mean_speed_m_s: float = 0.0  # the car's speed, sampled at every frame
+    max_speed_m_s: float = 0.0
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -61,6 +63,8 @@ class Result:
             lap_times_s=laps,
             best_lap_s=min(laps) if laps else None,
             wrong_way_s=round(sim.laps_timer.wrong_way_s, 3),
+            mean_speed_m_s=round(stats.mean_speed, 3),
+            max_speed_m_s=round(stats.max_speed, 3),
         )
 
 
@@ -98,7 +102,9 @@ class ExpertDriver:
 
 
 class ModelDriver:
-    """An ONNX steering model on the camera frames: the daemon's own autopilot step."""
+    """An ONNX steering model on the camera frames: the daemon's own autopilot step. A
+    model that predicts throttle drives with its own, under the cap (`[autopilot]
+    throttle`) and rise rate the car applies (rolle.car.throttle); NaN is a ModelError."""
 
     needs_frames = True
 
@@ -110,11 +116,28 @@ class ModelDriver:
         # The crop the model was trained with, as the daemon's autopilot uses it.
         self.crop = getattr(self.model, "trained_preprocess", None) or cfg.preprocess
         self.throttle = cfg.autopilot.throttle
+        self.rise_per_s = cfg.autopilot.throttle_rise_per_s
+        self.dt = 1.0 / cfg.camera.fps
+        self.driven = 0.0  # the throttle the model last drove with
 
     def decide(self, frame) -> tuple[float, float]:
-        from rolle.pipeline.model import autopilot_steering
+        from rolle.car.throttle import ThrottleFault, model_throttle
+        from rolle.pipeline.model import ModelError, autopilot_prediction
 
-        return autopilot_steering(self.model, frame.image, self.crop), self.throttle
+        steer, predicted = autopilot_prediction(self.model, frame.image, self.crop)
+        if predicted is None:
+            return steer, self.throttle
+        try:
+            self.driven = model_throttle(
+                predicted,
+                previous=self.driven,
+                dt_s=self.dt,
+                cap=self.throttle,
+                rise_per_s=self.rise_per_s,
+            )
+        except ThrottleFault as exc:
+            raise ModelError(f"{self.name}: {exc}") from None
+        return steer, self.driven
 
 
 def evaluate(

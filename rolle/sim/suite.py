@@ -150,10 +150,13 @@ def run_suite(
             "best_lap_s": r["best_lap_s"],
             "laps": r["laps"],
             "max_lateral_accel_m_s2": r["max_lateral_accel_m_s2"],
+            "mean_speed_m_s": r.get("mean_speed_m_s"),
+            "max_speed_m_s": r.get("max_speed_m_s"),
         }
         if model is not None:
             ref = expert[(t, name if by_name[name].moves_the_expert else "nominal")]
             row["expert_best_lap_s"] = ref["best_lap_s"]
+            row["lap_ratio"] = lap_ratio(r["best_lap_s"], ref["best_lap_s"])
         rows.append(row)
     worst = min(rows, key=lambda r: (r["autonomy"], -r["interventions"], -r["mean_abs_cte_m"]))
     driver = Path(model).name if model else "expert"
@@ -173,12 +176,20 @@ def run_suite(
     }
 
 
+def lap_ratio(best_lap_s: float | None, expert_best_lap_s: float | None) -> float | None:
+    """The model's best lap over the expert's under the same settings (1.10: 10% slower);
+    None when either drove no whole lap."""
+    if not best_lap_s or not expert_best_lap_s:
+        return None
+    return round(best_lap_s / expert_best_lap_s, 3)
+
+
 def table(suite: dict) -> str:
     """The suite as a text table, one row per cell, and the worst cell."""
     expert = any("expert_best_lap_s" in r for r in suite["cells"])
     head = ["track", "condition", "autonomy %", "interventions", "mean |cte| m", "best lap s"]
     if expert:
-        head.append("expert lap s")
+        head += ["expert lap s", "lap ratio"]
     lines = [head]
     for r in suite["cells"]:
         lap = "-" if r["best_lap_s"] is None else f"{r['best_lap_s']:.2f}"
@@ -191,8 +202,9 @@ def table(suite: dict) -> str:
             lap,
         ]
         if expert:
-            ref = r.get("expert_best_lap_s")
+            ref, ratio = r.get("expert_best_lap_s"), r.get("lap_ratio")
             row.append("-" if ref is None else f"{ref:.2f}")
+            row.append("-" if ratio is None else f"{ratio:.3f}")
         lines.append(row)
     widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
     text = [
