@@ -281,3 +281,30 @@ async def test_a_steering_only_model_still_drives_at_the_constant_throttle(daemo
     stop.set()
     await alive
     await ws.close()
+
+
+# -- scoring --
+
+
+def test_scoring_reports_the_throttle_error_of_a_model_that_predicts_throttle(tmp_path, capsys):
+    import json
+
+    from rolle.cli import main
+    from rolle.pipeline.scoring import score_run_dir
+    from rolle.train.synthetic import write_road_run
+
+    run = write_road_run(tmp_path / "data", 60, seed=1, varying_throttle=True).path
+    both = tiny_model(tmp_path / "both.onnx", 0.0, throttle=0.5)
+    with open_run(run) as r:
+        recorded = np.array([s.throttle for s in r.samples])
+    want = float(np.mean((0.5 - recorded) ** 2))
+    page = score_run_dir(run, both)
+    assert page["throttle_mse"] == pytest.approx(want, rel=1e-4)
+    assert page["predicted_throttle"] == pytest.approx([0.5] * 60)
+    assert main(["score", "--model", str(both), str(run)]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert lines[0]["throttle_mse"] == pytest.approx(want, rel=1e-4)
+    assert lines[-1]["run"] == "all" and lines[-1]["throttle_mse"] == pytest.approx(want, rel=1e-4)
+    # a steering-only model: no throttle error at all
+    steer = score_run_dir(run, tiny_model(tmp_path / "steer.onnx", 0.0))
+    assert "throttle_mse" not in steer and "predicted_throttle" not in steer

@@ -69,8 +69,34 @@ def predict(
     With one worker everything runs in the calling thread; with more, frames are decoded
     and preprocessed in a pool while the model answers the batch before.
     """
+    return predict_both(
+        run, samples, model, cfg, workers=workers, batch=batch, progress=progress, gate=gate
+    )[0]
+
+
+def predict_both(
+    run: Run,
+    samples: Sequence[Sample],
+    model: SteeringModel,
+    cfg: PreprocessConfig,
+    *,
+    workers: int = 1,
+    batch: int = BATCH,
+    progress: Callable[[int, int], None] | None = None,
+    gate: Callable[[], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """`predict`, with the model's throttle for each sample (None for a steering-only model)."""
     total = len(samples)
     out = np.empty(total, np.float32)
+    thr = np.empty(total, np.float32) if getattr(model, "predicts_throttle", False) else None
+
+    def answer(start: int, x: np.ndarray) -> None:
+        if thr is None:
+            out[start : start + len(x)] = model.predict_batch(x)
+            return
+        steer, throttle = model.predict_both_batch(x)
+        out[start : start + len(x)] = steer
+        thr[start : start + len(x)] = throttle
 
     def prepared(s: Sample) -> np.ndarray:
         return preprocess(run.load_image(s), cfg)
@@ -81,12 +107,10 @@ def predict(
             if gate:
                 gate()
             part = samples[start : start + batch]
-            out[start : start + len(part)] = model.predict_batch(
-                np.stack([prepared(s) for s in part])
-            )
+            answer(start, np.stack([prepared(s) for s in part]))
             if progress:
                 progress(start + len(part), total)
-        return out
+        return out, thr
     with ThreadPoolExecutor(workers, thread_name_prefix="score") as pool:
         pending = [pool.submit(prepared, s) for s in samples[0:batch]]
         for start in starts:
@@ -95,10 +119,10 @@ def predict(
             x = np.stack([f.result() for f in pending])
             nxt = start + batch
             pending = [pool.submit(prepared, s) for s in samples[nxt : nxt + batch]]
-            out[start : start + len(x)] = model.predict_batch(x)
+            answer(start, x)
             if progress:
                 progress(start + len(x), total)
-    return out
+    return out, thr
 
 
 def errors(human: np.ndarray, predicted: np.ndarray) -> tuple[float | None, float | None]:
@@ -153,11 +177,16 @@ def score_samples(
 ) -> dict:
     """`rolle score`: the counted frames of a run whose exclusions were already dropped."""
     samples = [s for s in run.samples if counts(s, include_autonomous)]
-    predicted = predict(
+    predicted, thr = predict_both(
         run, samples, model, crop_for(model, run.meta), workers=workers, progress=progress
     )
     mse, mae = errors(np.array([s.steering for s in samples]), predicted)
-    return {"run": run.id, "frames": len(samples), "mse": mse, "mae": mae}
+    out = {"run": run.id, "frames": len(samples), "mse": mse, "mae": mae}
+    if thr is not None:
+        out["throttle_mse"], out["throttle_mae"] = errors(
+            np.array([s.throttle for s in samples]), thr
+        )
+    return out
 
 
 def score_run_dir(
@@ -178,7 +207,7 @@ def score_run_dir(
     with open_run(run_dir, check_images=False) as run:
         ranges = run.excluded
         samples = run.samples
-        predicted = predict(
+        predicted, thr = predict_both(
             run, samples, model, crop_for(model, run.meta), progress=progress, gate=gate
         )
         mask = np.array(
@@ -187,6 +216,15 @@ def score_run_dir(
         human = np.array([s.steering for s in samples])
         mse, mae = errors(human[mask], predicted[mask])
         kept = [s for s, m in zip(samples, mask, strict=True) if m]
+        throttle = {}
+        if thr is not None:  # a model that predicts throttle: its error against the driver's
+            recorded = np.array([s.throttle for s in samples])
+            t_mse, t_mae = errors(recorded[mask], thr[mask])
+            throttle = {
+                "throttle_mse": t_mse,
+                "throttle_mae": t_mae,
+                "predicted_throttle": [round(float(v), 6) for v in thr],
+            }
         return {
             "run": run.id,
             "model": model.name,
@@ -199,6 +237,7 @@ def score_run_dir(
             "disagreements": disagreements(
                 kept, predicted[mask], samples[0].timestamp if samples else 0.0
             ),
+            **throttle,
         }
 
 
@@ -210,4 +249,7 @@ def pooled(results: list[dict]) -> dict:
     if frames:
         line["mse"] = math.fsum(r["mse"] * r["frames"] for r in counted) / frames
         line["mae"] = math.fsum(r["mae"] * r["frames"] for r in counted) / frames
+        if counted and all("throttle_mse" in r for r in counted):
+            for key in ("throttle_mse", "throttle_mae"):
+                line[key] = math.fsum(r[key] * r["frames"] for r in counted) / frames
     return line
