@@ -112,3 +112,19 @@ async def test_uploading_the_active_model_again_says_it_now_drives_not_to_activa
 
 async def _model_is(d, name: str) -> bool:
     return (await d.status())["model"] == name
+
+
+async def test_a_model_that_predicts_throttle_shows_its_throttle_and_the_slider_as_a_cap(
+    start_daemon, browser, tmp_path
+):
+    both = tiny_model(tmp_path / "both.onnx", steering=0.0, throttle=0.2)
+    async with opened(start_daemon, browser) as (_d, _c, page, _l):
+        label = page.locator("#auto-throttle-name")
+        await expect(label).to_have_text("Autonomous throttle")  # the shipped steering model
+        await expect(page.locator("#gauge-label")).to_have_text("throttle")
+        await upload(page, both)
+        await page.get_by_role("button", name="Activate both.onnx").click()
+        await expect(label).to_have_text("Autonomous throttle cap", timeout=15_000)
+        await expect(page.locator("#gauge-label")).to_have_text(
+            "throttle · model +0.20", timeout=10_000
+        )

@@ -456,6 +456,11 @@ function render() {
   $("r-rec").classList.toggle("rec-on", !!t.recording);
   setText("r-steer", fmt(t.steering));
   setText("r-pred", fmt(t.predicted));
+  // Under the commanded throttle, the model's own (before its cap and rise limit).
+  const modelThr = up && typeof t.predicted_throttle === "number" ? ` · model ${fmt(t.predicted_throttle)}` : "";
+  setText("gauge-label", `throttle${modelThr}`);
+  // A model that predicts throttle drives at its own, up to the slider: the slider is its cap.
+  setText("auto-throttle-name", t.model_predicts_throttle ? "Autonomous throttle cap" : "Autonomous throttle");
   setText("r-fps", typeof t.fps === "number" ? `${t.fps.toFixed(0)} fps` : "–");
   setText("r-age", typeof t.sent_age_ms === "number" ? `${t.sent_age_ms.toFixed(0)} ms` : "–");
   // Capture to wheels exists only while the model steers; otherwise it would repeat the frame age.
