@@ -658,9 +658,6 @@ def main() -> None:
         "--neutrals", type=int, default=15, help="`rolle neutral` runs to time (default 15)"
     )
     ap.add_argument(
-        "--rounds", type=int, default=3, help="activations per model attack (default 3)"
-    )
-    ap.add_argument(
         "--only",
         choices=[*SCENARIOS, "kill", "neutral", *MODEL_ATTACKS, *hostile_pilots.ATTACKS,
                  *HTTP_ATTACKS],

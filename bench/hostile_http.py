@@ -455,7 +455,10 @@ ATTACKS = {
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     """This file's options, also on hostile.py's command line."""
-    ap.add_argument("--rounds", type=int, default=3, help="A/B rounds (default 3)")
+    ap.add_argument(
+        "--rounds", type=int, default=3,
+        help="A/B rounds; for bench/hostile.py's model attacks, activations (default 3)",
+    )  # fmt: skip
     ap.add_argument("--warmup", type=float, default=3.0, help="s of load before measuring")
     ap.add_argument("--auto-seconds", type=float, default=15.0, help="s in autonomous mode")
     ap.add_argument("--run-frames", type=int, default=RUN_FRAMES, help="frames in each run")
