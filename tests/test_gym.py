@@ -286,6 +286,19 @@ def test_info_carries_cte_speed_laps_lap_times_and_interventions():
     env.close()
 
 
+def test_info_says_when_the_car_goes_the_wrong_way_and_for_how_long():
+    env = state_env()
+    _, info = env.reset(seed=0)
+    assert info["wrong_way"] is False and info["wrong_way_s"] == 0.0
+    for _ in range(32 * 4):  # reversing along the path for 4 s: well over a metre back
+        _, _, terminated, _, info = env.step(np.array([0.0, -0.6], np.float32))
+        if terminated:
+            break
+    assert info["wrong_way"] is True and info["wrong_way_s"] > 0.0
+    assert info["lap_times_s"] == []
+    env.close()
+
+
 def test_the_expert_laps_and_info_times_the_lap():
     env = state_env(max_seconds=25)
     expert = rolle.gym.expert_policy(env)

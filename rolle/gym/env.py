@@ -299,6 +299,8 @@ class TrackEnv(gym.Env):
             "distance_m": sim.distance_m,
             "laps": sim.laps,
             "lap_times_s": list(sim.laps_timer.times),
+            "wrong_way": sim.laps_timer.wrong_way,
+            "wrong_way_s": sim.laps_timer.wrong_way_s,
             "interventions": sim.interventions,
             "skipped": skipped,
         }
