@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import TextIO
 
 from rolle import config as config_mod
-from rolle import configfile, hardware
+from rolle import configfile, configsearch, hardware
 from rolle.config import Config, ThrottleConfig
 from rolle.errors import UserError
 from rolle.hw.actuators import Outputs
@@ -447,7 +447,7 @@ def _summary(console: Console, cfg: Config, updates: dict[str, dict]) -> None:
 
 
 def run_calibrate(
-    config_path: str | os.PathLike,
+    config_path: str | os.PathLike | None,
     *,
     console: Console | None = None,
     open_bus=default_open_bus,
@@ -455,6 +455,16 @@ def run_calibrate(
     port_in_use=None,
 ) -> int:
     console = console or Console()
+    if config_path is None and Path(configsearch.NAME).is_file():
+        config_path = configsearch.NAME  # ./rolle.toml, the default of old
+    elif config_path is None:  # else the file `rolle serve` reads (rolle.configsearch)
+        found = configsearch.find(None)
+        if found.path is None:
+            raise UserError(
+                "no config file to calibrate: start from the example (deploy/rolle-pi.toml in "
+                f"RollE's source), save it as {found.save_to} or pass it with --config"
+            )
+        config_path = found.path
     path = Path(config_path)
     if not path.is_file():
         raise UserError(
@@ -533,9 +543,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
         metavar="FILE",
-        default="rolle.toml",
         help='the car\'s config (hw.backend = "pi"); the pulse widths found are written '
-        "into it, the old file kept as FILE.bak",
+        "into it, the old file kept as FILE.bak (default: ./rolle.toml, else the file "
+        "rolle serve reads: $ROLLE_CONFIG, then ~/.config/rolle/rolle.toml)",
     )
 
 

@@ -316,6 +316,39 @@ def test_missing_config_file_names_the_example(tmp_path):
         run_calibrate(tmp_path / "nope.toml", console=ScriptConsole([]))
 
 
+def test_without_config_the_file_rolle_serve_reads_is_calibrated(car, tmp_path, monkeypatch):
+    path, bus = car
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # no ./rolle.toml here
+    monkeypatch.setenv("ROLLE_CONFIG", str(path))
+    code, console = calibrate(None, bus, SESSION)
+    assert code == 0, console.text
+    assert config.load(path).throttle.neutral_us == 1510.0
+
+
+def test_without_config_a_rolle_toml_in_the_current_folder_still_comes_first(
+    car, tmp_path, monkeypatch
+):
+    path, bus = car
+    other = tmp_path / "other.toml"
+    other.write_text(CONFIG)
+    monkeypatch.chdir(path.parent)
+    monkeypatch.setenv("ROLLE_CONFIG", str(other))
+    code, console = calibrate(None, bus, SESSION)
+    assert code == 0, console.text
+    assert config.load(path).throttle.neutral_us == 1510.0
+    assert other.read_text() == CONFIG
+
+
+def test_without_any_config_file_calibrate_names_where_to_put_one(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("ROLLE_CONFIG", raising=False)
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
+    with pytest.raises(UserError, match=r"rolle-pi\.toml.*xdg/rolle/rolle\.toml"):
+        run_calibrate(None, console=ScriptConsole([]))
+
+
 # -- the config writer --
 
 
