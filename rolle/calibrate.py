@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import select
 import signal
@@ -255,7 +256,8 @@ class Session:
                 except ValueError:
                     self.console.say(f"  {answer!r}? type + - ++ -- a pulse in us, ok, or q")
                     continue
-                if new != new:  # NaN
+                if not math.isfinite(new):  # "nan", "inf": no pulse width
+                    self.console.say(f"  {answer!r} is not a pulse width: type a number of us")
                     continue
             if not stage.lo <= new <= stage.hi:
                 new = min(stage.hi, max(stage.lo, new))

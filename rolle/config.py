@@ -168,6 +168,9 @@ class AutopilotConfig:
     # does (a model trained in the simulator must not drive a real car by surprise).
     shipped_model: bool = True
     throttle: float = 0.3  # constant throttle in autonomous mode, as in the paper
+    # A model that predicts its throttle too: it may raise it this fast (per second, in
+    # throttle units; lowering it is immediate), and never above `throttle`.
+    throttle_rise_per_s: float = 2.0
     threads: int = 1
     # Every model is first run once in a separate process: it may use this much address
     # space beyond the validator's own imports, and this long to load and answer one
@@ -184,6 +187,7 @@ class AutopilotConfig:
 
     def validate(self) -> None:
         _range("autopilot.throttle", self.throttle, -1.0, 1.0)
+        _range("autopilot.throttle_rise_per_s", self.throttle_rise_per_s, 0.01, 100.0)
         _range("autopilot.threads", self.threads, 1, 8)
         _range("autopilot.validate_memory_mb", self.validate_memory_mb, 16, 16384)
         _range("autopilot.validate_timeout_s", self.validate_timeout_s, 1.0, 600.0)

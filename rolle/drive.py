@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import asyncio
 
-from rolle.car.api import Car, frame_timeout_s
+from rolle.car.api import Car
+from rolle.car.control import frame_timeout_s
 from rolle.hw.camera import Frame
 from rolle.mailbox import Latest
 

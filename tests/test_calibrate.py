@@ -271,6 +271,15 @@ def test_throttle_limits_stay_gentle(car):
     assert (t.forward_us, t.reverse_us) == (1910.0, 1110.0)  # neutral 1510 +- 400
 
 
+@pytest.mark.parametrize("answer", ["nan", "inf", "-inf"])
+def test_a_pulse_that_is_not_a_number_is_told_and_changes_nothing(car, answer):
+    path, bus = car
+    code, console = calibrate(path, bus, [answer, *SESSION])
+    assert code == 0, console.text
+    assert f"{answer!r} is not a pulse width" in console.text
+    assert config.load(path).steering.center_us == 1520.0  # the session as if it was never typed
+
+
 def test_left_and_right_on_the_same_side_are_asked_again(car):
     path, bus = car
     answers = ["ok", "1300", "ok", "1400", "ok", "1200", "ok", "1800", "ok"] + SESSION[8:]

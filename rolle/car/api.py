@@ -5,17 +5,10 @@ interface. Each link opens a `Session`; a session asks, the car decides. Every r
 is a `Refused` with a stable code, every notice carries one, and whatever goes wrong
 the answer is neutral throttle.
 
-Rules the car keeps for all front-ends alike:
-
-- One pilot at a time: the first session that sends a control message holds the
-  lease until it goes silent for `command_timeout_s`, releases or its link drops.
-- The watchdog is a timer, not a frame tick. Only `drive` keeps a manual car's
-  throttle alive; in autonomous mode `drive` or `heartbeat` (the dead-man signal).
-- Stop is honoured from anyone, at once. After a Stop or any failsafe the throttle is
-  latched neutral until the pilot centres it (a `drive` with throttle 0), so a stale
-  command or a held key never resumes driving by itself.
-- In autonomous mode a `drive` with `takeover` steers the car for as long as such
-  messages arrive (each takeover counts as one intervention); without it the model drives.
+`Car` is the facade: it holds the models, the runs, the telemetry and the laps, and asks
+its control core (rolle/car/control.py, where the drive path and the safety rules are
+written down) for every decision about throttle, steering or neutral. It runs the
+core's lease deadline on an event-loop timer.
 
 Everything here runs on the event loop's thread.
 """
@@ -25,18 +18,16 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
-import math
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 from rolle import __version__
 from rolle.car import calibration, codes
 from rolle.car.autonomy import AutonomyCounter, LapTimer
 from rolle.car.autopilot import Autopilot, ModelReplaced, ModelStalled
 from rolle.car.codes import Refused
-from rolle.car.lease import Lease
+from rolle.car.control import BusFault, Control, command_value, frame_timeout_s
 from rolle.car.session import Session
 from rolle.car.wheels import Wheels
 from rolle.config import Config
@@ -48,30 +39,7 @@ from rolle.mailbox import Latest
 
 log = logging.getLogger("rolle.car")
 
-MODES = ("manual", "autonomous")
-
-
-class BusFault(RuntimeError):
-    """The I2C bus failed twice in a row: the car is stopped and the daemon should exit."""
-
-
-def command_value(name: str, value: Any) -> float:
-    """A command value: a real, finite number (not a bool, string, NaN or infinity)."""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not _finite(value):
-        raise Refused(codes.BAD_MESSAGE, f"'{name}' must be a finite number")
-    return max(-1.0, min(1.0, float(value)))
-
-
-def _finite(value: int | float) -> bool:
-    try:
-        return math.isfinite(value)
-    except OverflowError:  # an int too large for a float
-        return False
-
-
-def frame_timeout_s(fps: float) -> float:
-    """How long an autonomous car may go without a frame, or without the model steering."""
-    return max(0.25, 4.0 / fps)
+__all__ = ["BusFault", "Car", "FpsMeter", "command_value", "frame_timeout_s"]
 
 
 class FpsMeter:
@@ -93,7 +61,7 @@ class FpsMeter:
 
 
 class Car:
-    """The running car: its wheels, mode, pilot lease, autopilot, recording and telemetry."""
+    """The running car: its models, runs, telemetry and laps, over the control core."""
 
     def __init__(
         self,
@@ -107,19 +75,22 @@ class Car:
         sim=None,  # the simulator (state, map_png, map_transform, reset) or None
         config_file: Path | None = None,
     ) -> None:
-        self.cfg = cfg
         self.models = models
         self.runs = runs
         self.sim = sim
         self.config_file = config_file
-        self.wheels = Wheels(pwm, steering, throttle, self._bus_failed, self._bus_recovered)
+        self.control = Control(
+            cfg,
+            pwm,
+            steering,
+            throttle,
+            notice=self.notice,
+            lease_changed=self._lease_changed,
+            session_ended=self._session_ended,
+            fatal=self._fatal,
+        )
         self.autopilot = Autopilot()
-        self.autopilot_throttle = cfg.autopilot.throttle
-        self.mode = "manual"
-        self.lease = Lease(cfg.failsafe.command_timeout_s, self._timed_out)
-        self.latched = False
         self.recorder = None  # rolle.recording.Recorder, bound by the daemon
-        self.autonomy = AutonomyCounter()
         self.laps = LapTimer()
         self.links: dict[str, dict] = {}  # link state by name ("mqtt"), shown on the page
         self.telemetry: Latest[dict] = Latest()
@@ -129,11 +100,40 @@ class Car:
         self.fatal: asyncio.Future | None = None  # set when the daemon must exit non-zero
         self._sessions: dict[str, Session] = {}
         self._listeners: list[Callable[[dict], None]] = []
-        self._latch_told = False
-        self._frame_at = time.monotonic()
-        self._model_at = time.monotonic()  # when the model last steered (or was given the wheel)
+        self._lease_timer: asyncio.TimerHandle | None = None
         self._sim_lap: dict | None = None
         self._next_id = 0
+
+    # -- the core's state, read-only --
+
+    @property
+    def cfg(self) -> Config:
+        return self.control.cfg
+
+    @property
+    def mode(self) -> str:
+        return self.control.mode
+
+    @property
+    def latched(self) -> bool:
+        return self.control.latched
+
+    @property
+    def holder(self) -> str | None:
+        """The session that holds control, or None."""
+        return self.control.holder
+
+    @property
+    def wheels(self) -> Wheels:
+        return self.control.wheels
+
+    @property
+    def autonomy(self) -> AutonomyCounter:
+        return self.control.autonomy
+
+    @property
+    def autopilot_throttle(self) -> float:
+        return self.control.autopilot_throttle
 
     # -- links --
 
@@ -145,6 +145,9 @@ class Car:
         session = Session(self, session_id)
         self._sessions[session_id] = session
         return session
+
+    def disconnect(self, session_id: str) -> None:
+        self._sessions.pop(session_id, None)
 
     def subscribe(self, listener: Callable[[dict], None]) -> Callable[[], None]:
         """Notices (control, mode, failsafe, fault, recording, model, ...) for `listener`."""
@@ -172,157 +175,71 @@ class Car:
         self.recorder = recorder
 
     def arm(self) -> None:
-        self.wheels.arm()
+        self.control.arm()
 
     def shutting_down(self) -> None:
         """The daemon is stopping: neutral now, and every front-end told while it can still hear."""
-        self._halt(codes.SHUTDOWN, "the daemon is stopping", release=True)
+        self.control.shutting_down()
 
     def safe_stop(self) -> None:
         """The last writes of every exit path."""
-        self.lease.cancel()
-        self.mode = "manual"
-        self.autonomy.end()
-        self.wheels.safe_stop()
+        self.control.safe_stop()
 
     def close(self) -> None:
         self.autopilot.close()
 
-    # -- the lease and the watchdog --
+    # -- the core's hooks --
 
-    @property
-    def holder(self) -> str | None:
-        """The session that holds control, or None."""
-        return self.lease.holder
+    def _lease_changed(self, deadline: float | None) -> None:
+        """The lease's watchdog is a timer (`call_later`), not a frame tick: a pilot that
+        stops sending is stopped `command_timeout_s` after its last command."""
+        if self._lease_timer is not None:
+            self._lease_timer.cancel()
+            self._lease_timer = None
+        if deadline is not None:
+            delay = max(0.0, deadline - self.control.clock())
+            self._lease_timer = asyncio.get_running_loop().call_later(delay, self._lease_due)
 
-    def _claim(self, session_id: str) -> None:
-        if self.lease.claim(session_id):
-            log.info("%s takes control", session_id)
-            self.notice({"type": "control", "pilot": session_id})
+    def _lease_due(self) -> None:
+        self._lease_timer = None
+        self.control.expire()
 
-    def _timed_out(self) -> None:
-        timeout = self.cfg.failsafe.command_timeout_s
-        self._halt(
-            codes.NO_COMMAND,
-            f"no command from the pilot for {timeout:g} s: throttle neutral",
-            release=True,
-        )
-
-    def _release(self, session_id: str, code: str, text: str) -> None:
-        if self.holder != session_id:
-            return
-        self._halt(code, f"{text}: throttle neutral", release=True)
-
-    def _halt(self, code: str, reason: str, *, release: bool) -> None:
-        """Every stop and failsafe: manual mode, neutral, the throttle latched, everyone told."""
-        was = self.mode
-        self.mode = "manual"
-        self._end_session()
-        self.wheels.neutral()
-        self.latched, self._latch_told = True, False
-        if release and self.holder is not None:
-            log.info("%s releases control", self.lease.end())
-        if code in (codes.STOP_PRESSED, codes.SHUTDOWN):
-            log.info("stopped: %s", reason)
-        else:
-            log.warning("failsafe: %s", reason)
-        self.notice({"type": "failsafe", "code": code, "reason": reason})
-        if release:
-            self.notice({"type": "control", "pilot": self.holder})
-        if was != self.mode:
-            self.notice({"type": "mode", "mode": self.mode})
-
-    # -- control messages --
-
-    def _drive(self, session_id: str, steering: float, throttle: float, takeover: bool) -> None:
-        steering = command_value("steering", steering)
-        throttle = command_value("throttle", throttle)
-        self._claim(session_id)
-        self.lease.kick()
-        if self.wheels.fault and self.cfg.hw.on_bus_error == "exit":
-            return
-        if self.latched:
-            if throttle != 0.0:
-                # The wheels still steer; the throttle stays neutral until it is centred.
-                self.wheels.steer(steering)
-                if not self._latch_told:  # once per latch
-                    self._latch_told = True
-                    raise Refused(
-                        codes.STOP_LATCHED,
-                        "the car was stopped: centre the throttle (let go of the controls) to drive again",
-                    )
-                return
-            self.latched = False
-        if self.mode == "manual":
-            self.wheels.write(steering, throttle)
-            return
-        if takeover:
-            if self.autonomy.takeover(True):
-                log.info("takeover %d by %s", self.autonomy.current.interventions, session_id)
-            self.wheels.write(steering, throttle)
-        elif self.autonomy.taking_over:
-            self.autonomy.takeover(False)
-            self._model_at = time.monotonic()  # the model has the wheel again from the next frame
-
-    def _heartbeat(self, session_id: str) -> None:
-        self._claim(session_id)
-        if self.mode == "autonomous":  # in manual mode only drive keeps the throttle alive
-            self.lease.kick()
-            if self.autonomy.taking_over:  # hands off the wheel: the model steers again
-                self.autonomy.takeover(False)
-                self._model_at = time.monotonic()
-
-    def _set_mode(self, session_id: str, mode: str) -> None:
-        if mode not in MODES:
-            raise Refused(codes.BAD_MESSAGE, f"mode must be 'manual' or 'autonomous', got {mode!r}")
-        self._claim(session_id)
-        if mode == "autonomous":
-            if self.autopilot.model is None:
-                raise Refused(
-                    codes.NO_MODEL,
-                    "no model loaded: upload or activate a model before switching to autonomous",
-                )
-            if self.latched:
-                raise Refused(
-                    codes.STOP_LATCHED,
-                    "the car was stopped: centre the throttle before switching to autonomous",
-                )
-        if mode == self.mode:
-            return
-        self.mode = mode
-        if mode == "autonomous":
-            self.autonomy.start()
-            self._model_at = time.monotonic()
-        else:
-            self._end_session()
-            self.wheels.neutral()
-        log.info("mode %s (%s)", mode, session_id)
-        self.notice({"type": "mode", "mode": mode})
-
-    def _end_session(self) -> None:
-        summary = self.autonomy.end()
-        if summary is None:
-            return
-        log.info(
-            "autonomous session: %.1f s, %d interventions, autonomy %.1f%%",
-            summary["autonomous_s"],
-            summary["interventions"],
-            summary["autonomy"],
-        )
-        self.notice({"type": "session", **summary})
+    def _session_ended(self, summary: dict) -> None:
         if self.recorder is not None:
             self.recorder.note("autonomy_sessions", summary)
 
-    def _record(self, session_id: str, on: bool) -> None:
+    def _fatal(self, exc: BaseException) -> None:
+        if self.fatal is not None and not self.fatal.done():
+            self.fatal.set_exception(exc)
+
+    # -- control messages (from a Session) --
+
+    def claim(self, session_id: str) -> None:
+        self.control.claim(session_id)
+
+    def release(self, session_id: str, code: str, text: str) -> None:
+        self.control.release(session_id, code, text)
+
+    def drive(self, session_id: str, steering: float, throttle: float, takeover: bool) -> None:
+        self.control.drive(session_id, steering, throttle, takeover)
+
+    def heartbeat(self, session_id: str) -> None:
+        self.control.heartbeat(session_id)
+
+    def set_mode(self, session_id: str, mode: str) -> None:
+        self.control.set_mode(session_id, mode, model_loaded=self.autopilot.model is not None)
+
+    def record(self, session_id: str, on: bool) -> None:
         if not isinstance(on, bool):
             raise Refused(codes.BAD_MESSAGE, "record needs 'on': true or false")
-        self._claim(session_id)
+        self.claim(session_id)
         if self.recorder is None:
             raise Refused(codes.RECORDING_FAILED, "recording is not available")
         if not on:
-            if self.recorder.active and self.autonomy.current is not None:
+            current = self.autonomy.current
+            if self.recorder.active and current is not None:
                 # The session goes on, the run ends: the run keeps what it saw of it.
-                so_far = self.autonomy.current.summary(time.monotonic())
+                so_far = current.summary(self.control.clock())
                 self.recorder.note("autonomy_sessions", {**so_far, "open": True})
             self.recorder.stop()
             return
@@ -334,13 +251,11 @@ class Car:
                 f"cannot start recording: {exc.strerror or exc}",
             ) from None
 
-    def _set_autopilot_throttle(self, session_id: str, value: float) -> None:
-        value = command_value("throttle", value)
-        self._claim(session_id)
-        self.autopilot_throttle = value
+    def set_autopilot_throttle(self, session_id: str, value: float) -> None:
+        self.control.set_autopilot_throttle(session_id, value)
 
-    def _mark_lap(self, session_id: str) -> None:
-        self._claim(session_id)
+    def mark_lap(self, session_id: str) -> None:
+        self.claim(session_id)
         lap = self.laps.mark()
         if lap is not None:
             log.info("lap %d: %.2f s", len(self.laps.marks) - 1, lap)
@@ -356,38 +271,32 @@ class Car:
             }
         )
 
-    def _reset_sim(self, session_id: str) -> None:
+    def reset_sim(self, session_id: str) -> None:
         if self.sim is None:
             raise Refused(codes.NOT_SIM, "reset is only for the simulator")
-        self._claim(session_id)
+        self.claim(session_id)
         self.sim.reset()
 
     def stop(self, source: str = "", text: str = "stop pressed") -> None:
         """Emergency stop: honoured from anyone, at once. It takes no control."""
-        self._halt(codes.STOP_PRESSED, text, release=False)
+        self.control.stop(text)
 
     # -- calibration --
 
     def calibration(self) -> dict:
         return calibration.as_answer(self.cfg, self.config_file)
 
-    def _calibrate(
+    def calibrate(
         self, session_id: str, steering: dict | None, throttle: dict | None, confirm: bool
     ) -> dict:
         """Live calibration from the page: new pulse points, applied at once to the wheels."""
         calibration.check_request(steering, throttle, confirm)
-        if self.mode == "autonomous":
-            raise Refused(codes.CALIBRATING, "calibrate in manual mode: the model is driving")
-        self._claim(session_id)
-        self.cfg = new = calibration.calibrated(self.cfg, steering, throttle)
-        w = self.wheels
-        w.steering.cfg, w.throttle.cfg = new.steering, new.throttle
-        # Re-write the values in force through the new calibration, so the wheels show it now.
-        w.write(*w.values)
+        new = calibration.calibrated(self.cfg, steering, throttle)
+        self.control.calibrate(session_id, new)
         return self.calibration()
 
-    async def _save_calibration(self, session_id: str) -> str:
-        self._claim(session_id)
+    async def save_calibration(self, session_id: str) -> str:
+        self.claim(session_id)
         path = await calibration.save(self.cfg, self.config_file)
         log.info("calibration saved to %s", path)
         return path
@@ -410,7 +319,7 @@ class Car:
             raise Refused(getattr(exc, "code", None) or codes.BAD_MODEL, str(exc)) from None
         self.models.active = model.name
         self.autopilot.use(model)
-        self._model_at = time.monotonic()
+        self.control.model_given()
         log.info("model %s active (process %d)", model.name, model.pid)
         self.notice({"type": "model", "model": model.name})
 
@@ -451,35 +360,15 @@ class Car:
         log.info("model %s deleted", name)
 
     def _model_failed(self, code: str, exc: BaseException) -> None:
-        reason = f"the model failed ({exc}): throttle neutral, manual mode"
-        log.error(reason)
-        if self.mode == "autonomous":
-            self._halt(code, reason, release=False)
-        else:
-            self.notice({"type": "fault", "code": code, "error": reason})
+        self.control.model_failed(code, exc)
         if self.autopilot.model is None:  # its process was killed, or died
             self.models.active = None
             self.notice({"type": "model", "model": None})
 
     # -- the bus --
 
-    def _bus_failed(self, exc: OSError) -> None:
-        message = self.wheels.fault or f"I2C error talking to the PCA9685: {exc}"
-        self.lease.end()
-        self.mode = "manual"
-        self._end_session()
-        self.latched, self._latch_told = True, False
-        self.notice({"type": "fault", "code": codes.BUS_FAULT, "error": message})
-        self.notice({"type": "failsafe", "code": codes.BUS_FAULT, "reason": message})
-        self.notice({"type": "control", "pilot": None})
-        if self.cfg.hw.on_bus_error == "exit" and self.fatal is not None and not self.fatal.done():
-            self.fatal.set_exception(BusFault(message))
-
-    def _bus_recovered(self) -> None:
-        self.notice({"type": "fault", "code": codes.BUS_FAULT, "error": None})
-
     def check_bus(self) -> None:
-        self.wheels.check_bus(retry=self.cfg.hw.on_bus_error == "retry")
+        self.control.check_bus()
 
     # -- frames --
 
@@ -491,12 +380,15 @@ class Car:
 
     def frame_captured(self) -> None:
         """The camera delivered a frame (called by the capture task, whatever the model does)."""
-        now = time.monotonic()
-        self._frame_at = now
-        self.camera_fps.tick(now)
+        self.camera_fps.tick(self.control.frame_captured())
 
     async def on_frame(self, frame: Frame) -> None:
-        """For each newest frame: the autopilot's step, then the telemetry."""
+        """For each newest frame: the autopilot's step, then the telemetry.
+
+        The core decides what reaches the wheels: `control.autonomous_step(steering,
+        throttle)`, throttle None for a steering-only model (the constant
+        `autopilot_throttle`), or the model's predicted throttle.
+        """
         predicted = latency_ms = None
         model = self.autopilot.model
         if model is not None:
@@ -509,49 +401,18 @@ class Car:
             except Exception as exc:  # any model failure: the failsafe, never a crash
                 self._model_failed(codes.MODEL_FAILED, exc)
             else:
-                if (
-                    self.mode == "autonomous"
-                    and self.autopilot.model is model
-                    and self.holder is not None
-                    and not self.autonomy.taking_over
-                    and self.wheels.write(predicted, self.autopilot_throttle)
-                ):
-                    self._model_at = time.monotonic()
+                if self.autopilot.model is model and self.control.autonomous_step(predicted):
                     latency_ms = (time.time() - frame.t) * 1000.0
         if self.recorder is not None:
             self.recorder.predicted(frame.index, predicted)
         self.publish(frame, predicted, latency_ms)
 
     def check_alive(self) -> None:
-        """Autonomous mode needs fresh frames and a model that keeps steering; else stop.
-
-        A model gets as long as a pilot does (`command_timeout_s`): the car never drives on
-        a stale command, human or model, for longer than that.
-        """
-        if self.mode != "autonomous":
-            return
-        now = time.monotonic()
-        frames = frame_timeout_s(self.cfg.camera.fps)
-        steering = max(frames, self.cfg.failsafe.command_timeout_s)
-        if now - self._frame_at > frames:
-            self._halt(
-                codes.CAMERA_FAILED,
-                f"camera failed (no frame for {now - self._frame_at:.2f} s): throttle neutral, manual mode",
-                release=False,
-            )
-        elif not self.autonomy.taking_over and now - self._model_at > steering:
-            self._halt(
-                codes.MODEL_STALLED,
-                f"the model has not steered for {now - self._model_at:.2f} s: throttle neutral, manual mode",
-                release=False,
-            )
+        """Autonomous mode needs fresh frames and a model that keeps steering; else stop."""
+        self.control.check_alive()
 
     def camera_failed(self, exc: BaseException) -> None:
-        reason = f"camera failed ({exc}): throttle neutral, manual mode"
-        if self.mode == "autonomous":
-            self._halt(codes.CAMERA_FAILED, reason, release=False)
-        else:
-            self.notice({"type": "fault", "code": codes.CAMERA_FAILED, "error": reason})
+        self.control.camera_failed(exc)
 
     # -- what the car reports --
 
@@ -567,7 +428,7 @@ class Car:
             "steering": steering,
             "throttle": throttle,
             "pwm": self.wheels.read_back() if read_back else self.wheels.pulses,
-            "fps": round(self.camera_fps.fps(time.monotonic()), 1),
+            "fps": round(self.camera_fps.fps(self.control.clock()), 1),
             "model": self.autopilot.name,
             "pilot": self.holder is not None,
             "fault": self.wheels.fault,
