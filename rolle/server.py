@@ -95,20 +95,44 @@ def _car(request: web.Request) -> Car:
     return request.app[SITE].car
 
 
-def _error(code: str, text: str, status: int) -> web.Response:
-    return web.json_response({"error": text, "code": code}, status=status)
+class HttpRefused(Refused):
+    """A refusal that says its own HTTP status (and headers): `Refused` with more to say."""
+
+    def __init__(self, code: str, text: str, status: int, headers: dict | None = None) -> None:
+        super().__init__(code, text)
+        self.status, self.headers = status, headers or {}
 
 
-def _refused(exc: Refused) -> web.Response:
-    status = {
-        codes.NOT_FOUND: 404,
-        codes.MODEL_NOT_FOUND: 404,
-        codes.MODEL_SHIPPED: 403,
-        codes.MODEL_ACTIVE: 409,
-        codes.BUSY: 409,
-        codes.STORAGE: 507,
-    }.get(exc.code, 400)
-    return _error(exc.code, exc.text, status)
+HTTP_STATUS = {  # a refusal's status by code; any other code is 400
+    codes.NOT_FOUND: 404,
+    codes.MODEL_NOT_FOUND: 404,
+    codes.MODEL_SHIPPED: 403,
+    codes.MODEL_ACTIVE: 409,
+    codes.BUSY: 409,
+    codes.NOTHING_TO_UNDO: 409,
+    codes.STORAGE: 507,
+    codes.UNAUTHORIZED: 401,
+    codes.FORBIDDEN_ORIGIN: 403,
+    codes.TOO_LARGE: 413,
+}
+
+
+def _answer(exc: Refused) -> web.Response:
+    """The one way a refusal becomes HTTP: `{"error": text, "code": code}` and its status."""
+    if isinstance(exc, HttpRefused):
+        status, headers = exc.status, exc.headers
+    else:
+        status, headers = HTTP_STATUS.get(exc.code, 400), {}
+    return web.json_response({"error": exc.text, "code": exc.code}, status=status, headers=headers)
+
+
+@web.middleware
+async def refusals(request: web.Request, handler):
+    """Every `Refused` a route (or the access check) raises, answered as HTTP."""
+    try:
+        return await handler(request)
+    except Refused as exc:
+        return _answer(exc)
 
 
 # -- access --
@@ -167,14 +191,14 @@ async def access(request: web.Request, handler):
     authorised = _authorised(request)
     if request.method in UNSAFE_METHODS and _foreign(request):
         # Refused before the connection is trusted: a foreign page's cookie earns it nothing.
-        return _error(
-            "forbidden_origin", "refused: this request came from a page that is not this car's", 403
+        raise Refused(
+            codes.FORBIDDEN_ORIGIN, "refused: this request came from a page that is not this car's"
         )
     guard = request.app.get(GUARD)
     if authorised and guard is not None and request.transport is not None:
         guard.trust(request.transport)  # never evicted or timed out as a stranger
     if (path.startswith("/api/") or path == "/ws") and not authorised:
-        return _error("unauthorized", "missing or wrong token", 401)
+        raise Refused(codes.UNAUTHORIZED, "missing or wrong token")
     return await handler(request)
 
 
@@ -197,15 +221,15 @@ def _body_limit(request: web.Request) -> int:
     return BODY_LIMITS.get((request.method, name), MAX_CONTROL_BYTES)
 
 
-def _too_large(limit: int) -> web.Response:
-    return _error("too_large", f"the body is larger than {limit} bytes", 413)
+def _too_large(limit: int) -> Refused:
+    return Refused(codes.TOO_LARGE, f"the body is larger than {limit} bytes")
 
 
 @web.middleware
 async def bodies(request: web.Request, handler):
     limit = _body_limit(request)
     if (request.content_length or 0) > limit:
-        resp = _too_large(limit)
+        resp = _answer(_too_large(limit))
     else:
         resp = await handler(request)
     if not request.content.at_eof() and not isinstance(resp, web.WebSocketResponse):
@@ -247,14 +271,14 @@ async def _body(request: web.Request, limit: int) -> bytes:
                 return b"".join(parts)
             size += len(chunk)
             if size > limit:
-                raise _Refusal(413, "too_large", f"the body is larger than {limit} bytes")
+                raise _too_large(limit)
             parts.append(chunk)
     except TimeoutError:
-        raise _Refusal(
-            408, codes.BAD_MESSAGE, f"the body stopped arriving for {UPLOAD_IDLE_S:g} s"
+        raise HttpRefused(
+            codes.BAD_MESSAGE, f"the body stopped arriving for {UPLOAD_IDLE_S:g} s", 408
         ) from None
     except HttpProcessingError as exc:  # a broken chunked encoding, say
-        raise _Refusal(400, codes.BAD_MESSAGE, f"unreadable body: {exc.message}") from None
+        raise Refused(codes.BAD_MESSAGE, f"unreadable body: {exc.message}") from None
 
 
 # -- pages --
@@ -310,25 +334,15 @@ async def runs_list(request: web.Request) -> web.Response:
 async def run_details(request: web.Request) -> web.Response:
     car = _car(request)
     run_id = request.match_info["id"]
-    try:
-        run_dir = car.runs.path(run_id)
-        reader = request.app[READER]
-        body = await _read(
-            reader.details(car.runs.data_dir, run_id, run_dir, car.runs.busy(run_id))
-        )
-    except Refused as exc:
-        return _refused(exc)
-    except _Refusal as refusal:
-        return refusal.response
+    run_dir = car.runs.path(run_id)
+    reader = request.app[READER]
+    body = await _read(reader.details(car.runs.data_dir, run_id, run_dir, car.runs.busy(run_id)))
     return web.Response(body=body, content_type="application/json")
 
 
 async def run_zip(request: web.Request) -> web.StreamResponse:
     run_id = request.match_info["id"]
-    try:
-        chunks = _car(request).runs.zip_chunks(run_id)
-    except Refused as exc:
-        return _refused(exc)
+    chunks = _car(request).runs.zip_chunks(run_id)
     resp = web.StreamResponse(
         headers={
             "Content-Type": "application/zip",
@@ -353,10 +367,7 @@ async def run_zip(request: web.Request) -> web.StreamResponse:
 
 async def run_delete(request: web.Request) -> web.Response:
     run_id = request.match_info["id"]
-    try:
-        await _car(request).runs.delete(run_id)
-    except Refused as exc:
-        return _refused(exc)
+    await _car(request).runs.delete(run_id)
     return web.json_response({"deleted": run_id})
 
 
@@ -369,23 +380,12 @@ READER: web.AppKey[RunReader] = web.AppKey("reader", RunReader)
 FRAME_CACHE = "private, max-age=86400"  # a recorded frame never changes
 
 
-def _fail(status: int, code: str, text: str) -> web.Response:
-    return _error(code, text, status)
-
-
-class _Refusal(Exception):
-    def __init__(self, status: int, code: str, text: str, headers: dict | None = None) -> None:
-        super().__init__(text)
-        self.response = _fail(status, code, text)
-        self.response.headers.update(headers or {})
-
-
 def _review_run(request: web.Request) -> str:
     run_id = request.match_info["id"]
     try:
         _car(request).runs.path(run_id)
     except Refused as exc:
-        raise _Refusal(404, exc.code, exc.text) from None
+        raise HttpRefused(exc.code, exc.text, 404) from None
     return run_id
 
 
@@ -394,11 +394,11 @@ async def _json_object(request: web.Request) -> dict:
     try:
         body = _decode(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:
-        raise _Refusal(400, codes.BAD_MESSAGE, f"not valid JSON: {exc}") from None
+        raise Refused(codes.BAD_MESSAGE, f"not valid JSON: {exc}") from None
     except Refused as exc:
-        raise _Refusal(400, exc.code, exc.text) from None
+        raise HttpRefused(exc.code, exc.text, 400) from None
     if not isinstance(body, dict):
-        raise _Refusal(400, codes.BAD_MESSAGE, "the body must be a JSON object")
+        raise Refused(codes.BAD_MESSAGE, "the body must be a JSON object")
     return body
 
 
@@ -408,14 +408,14 @@ async def _read(work):
     try:
         return await work
     except FileNotFoundError:  # the run was deleted meanwhile
-        raise _Refusal(404, codes.NOT_FOUND, "no such run") from None
+        raise Refused(codes.NOT_FOUND, "no such run") from None
     except ReaderPaused:
         text = "the car is driving autonomously: runs are read once it is back in manual mode"
-        raise _Refusal(503, codes.BUSY, text, later) from None
+        raise HttpRefused(codes.BUSY, text, 503, later) from None
     except ReaderBusy:
-        raise _Refusal(503, codes.BUSY, "many runs are being read; try again", later) from None
+        raise HttpRefused(codes.BUSY, "many runs are being read; try again", 503, later) from None
     except ReaderFailed as exc:
-        raise _Refusal(503, codes.BUSY, str(exc), later) from None
+        raise HttpRefused(codes.BUSY, str(exc), 503, later) from None
 
 
 async def _run_log(request: web.Request) -> tuple[Path, review.RunLog]:
@@ -424,17 +424,6 @@ async def _run_log(request: web.Request) -> tuple[Path, review.RunLog]:
     return run_dir, await _read(request.app[READER].log(run_dir))
 
 
-def _refusals(handler):
-    async def wrapped(request: web.Request) -> web.StreamResponse:
-        try:
-            return await handler(request)
-        except _Refusal as refusal:
-            return refusal.response
-
-    return wrapped
-
-
-@_refusals
 async def run_log(request: web.Request) -> web.StreamResponse:
     _run_dir, log = await _run_log(request)
     # Gzip (a quarter of the size, for a phone on the car's Wi-Fi) is made once per change.
@@ -455,18 +444,17 @@ async def run_log(request: web.Request) -> web.StreamResponse:
     return resp
 
 
-@_refusals
 async def run_frame(request: web.Request) -> web.StreamResponse:
     _review_run(request)
     text = request.match_info["n"]
     if not (text.isascii() and text.isdigit() and len(text) <= 9):
-        return _fail(404, "not_found", "no such frame")
+        raise Refused(codes.NOT_FOUND, "no such frame")
     run_dir, log = await _run_log(request)
     try:
         # One thread hop reads it all: scrubbing asks for many small frames in a row.
         jpeg, etag = await asyncio.to_thread(review.frame_jpeg, run_dir, log, int(text))
     except review.FrameNotFound:
-        return _fail(404, "not_found", f"run {run_dir.name} has no frame {text}")
+        raise Refused(codes.NOT_FOUND, f"run {run_dir.name} has no frame {text}") from None
     headers = {"Cache-Control": FRAME_CACHE, "ETag": etag}
     if etag in request.headers.get("If-None-Match", ""):
         return web.Response(status=304, headers=headers)
@@ -477,22 +465,20 @@ def _idle_run(request: web.Request) -> str:
     """The run named in the path, which must not be recording (its run.json is rewritten then)."""
     run_id = _review_run(request)
     if _car(request).runs.busy(run_id):
-        raise _Refusal(409, "busy", "that run is being recorded; stop recording first")
+        raise Refused(codes.BUSY, "that run is being recorded; stop recording first")
     return run_id
 
 
-@_refusals
 async def run_set_excluded(request: web.Request) -> web.Response:
     run_id = _idle_run(request)
     body = await _json_object(request)
     if "ranges" not in body:
-        return _fail(400, "bad_message", "the body needs 'ranges': [[first, last], ...]")
+        raise Refused(codes.BAD_MESSAGE, "the body needs 'ranges': [[first, last], ...]")
     _run_dir, log = await _run_log(request)
     data_dir = _car(request).runs.data_dir
     return await _change_excluded(review.set_excluded, data_dir, run_id, log, body["ranges"])
 
 
-@_refusals
 async def run_undo_excluded(request: web.Request) -> web.Response:
     run_id = _idle_run(request)
     _run_dir, log = await _run_log(request)
@@ -504,37 +490,36 @@ async def _change_excluded(change, *args) -> web.Response:
     try:
         result = await asyncio.to_thread(change, *args)
     except review.BadRanges as exc:
-        return _fail(400, "bad_message", str(exc))
+        raise Refused(codes.BAD_MESSAGE, str(exc)) from None
     except review.NothingToUndo as exc:
-        return _fail(409, codes.NOTHING_TO_UNDO, str(exc))
+        raise Refused(codes.NOTHING_TO_UNDO, str(exc)) from None
     except UserError as exc:  # run.json unreadable: nothing written
-        return _fail(507, "storage", str(exc))
+        raise Refused(codes.STORAGE, str(exc)) from None
     except OSError as exc:  # a full disk, a read-only data dir: run.json is as it was
-        return _fail(507, "storage", f"exclusions not saved: {exc.strerror or exc}")
+        raise Refused(codes.STORAGE, f"exclusions not saved: {exc.strerror or exc}") from None
     return web.json_response(result)
 
 
-@_refusals
 async def run_score(request: web.Request) -> web.Response:
     car = _car(request)
     run_id = _review_run(request)
     body = await _json_object(request)
     name = body.get("model")
     if not isinstance(name, str) or not name:
-        return _fail(400, "bad_message", "the body needs 'model': the name of a model")
+        raise Refused(codes.BAD_MESSAGE, "the body needs 'model': the name of a model")
     try:
         model_path = car.models.path(name)
     except ModelNotFound:
-        return _fail(404, "model_not_found", f"no model named {name!r}")
+        raise Refused(codes.MODEL_NOT_FOUND, f"no model named {name!r}") from None
     if car.runs.busy(run_id):
-        return _fail(409, "busy", "that run is being recorded; stop recording first")
+        raise Refused(codes.BUSY, "that run is being recorded; stop recording first")
 
     def may_run() -> bool:  # checked by the job between batches, from its thread
         return car.mode != "autonomous"
 
     if not may_run():
-        return _fail(
-            409, "busy", "the car is driving autonomously; score when it is back in manual"
+        raise Refused(
+            codes.BUSY, "the car is driving autonomously; score when it is back in manual"
         )
     run_dir = car.runs.path(run_id)
 
@@ -546,7 +531,7 @@ async def run_score(request: web.Request) -> web.Response:
     try:
         job = request.app[JOBS].start("score", (run_id, name), work, may_run)
     except JobBusy as exc:
-        return _fail(409, "busy", str(exc))
+        raise Refused(codes.BUSY, str(exc)) from None
     return web.json_response({"job": job.id}, status=202)
 
 
@@ -571,7 +556,7 @@ async def _close_reader(app: web.Application) -> None:
 async def job_status(request: web.Request) -> web.Response:
     job = request.app[JOBS].get(request.match_info["job"])
     if job is None:
-        return _fail(404, "not_found", "no such job")
+        raise Refused(codes.NOT_FOUND, "no such job")
     return web.json_response(job)
 
 
@@ -590,7 +575,7 @@ async def models_list(request: web.Request) -> web.Response:
 async def models_upload(request: web.Request) -> web.Response:
     car = _car(request)
     if not request.content_type.startswith("multipart/"):
-        return _error(codes.BAD_MESSAGE, "upload the .onnx file as multipart/form-data", 400)
+        raise Refused(codes.BAD_MESSAGE, "upload the .onnx file as multipart/form-data")
     staged = None
     try:
         async with asyncio.timeout(UPLOAD_IDLE_S):
@@ -599,7 +584,7 @@ async def models_upload(request: web.Request) -> web.Response:
             while part is not None and not getattr(part, "filename", None):
                 part = await reader.next()
         if part is None:
-            return _error(codes.BAD_MESSAGE, "no file in the upload", 400)
+            raise Refused(codes.BAD_MESSAGE, "no file in the upload")
         # Staged beside the models under the user's own name: a refusal names their file.
         staged = car.stage_upload(part.filename)
         size = 0
@@ -613,18 +598,16 @@ async def models_upload(request: web.Request) -> web.Response:
                 size += len(chunk)
                 if size > MAX_MODEL_BYTES:
                     limit = MAX_MODEL_BYTES // (1024 * 1024)
-                    return _error("too_large", f"model file is larger than {limit} MB", 413)
+                    raise Refused(codes.TOO_LARGE, f"model file is larger than {limit} MB")
                 f.write(chunk)
         name = await car.keep_upload(staged)
     except TimeoutError:
-        return _error(
+        raise HttpRefused(
             codes.BAD_MESSAGE, f"the upload stopped arriving for {UPLOAD_IDLE_S:g} s", 408
-        )
+        ) from None
     except OSError as exc:  # disk full, no file handles, a read-only data dir
         log.error("model upload failed: %s", exc)
-        return _error(codes.STORAGE, f"could not store the model: {exc.strerror or exc}", 507)
-    except Refused as exc:
-        return _refused(exc)
+        raise Refused(codes.STORAGE, f"could not store the model: {exc.strerror or exc}") from None
     finally:
         if staged is not None:
             car.models.discard(staged)
@@ -646,10 +629,7 @@ async def _model_change(request: web.Request, change, key: str) -> web.Response:
     """Activate or delete the named model; answers `{key: name, "models": [...]}`."""
     car = _car(request)
     name = request.match_info["name"]
-    try:
-        await change(car, name)
-    except Refused as exc:
-        return _refused(exc)
+    await change(car, name)
     return web.json_response({key: name, "models": await _models(car)})
 
 
@@ -928,7 +908,7 @@ async def _carry_out(car: Car, client: Client, item: dict | Refused) -> None:
 async def websocket(request: web.Request) -> web.StreamResponse:
     car = _car(request)
     if not _same_origin(request):
-        return _error("forbidden_origin", "cross-site websocket refused", 403)
+        raise Refused(codes.FORBIDDEN_ORIGIN, "cross-site websocket refused")
     ws = web.WebSocketResponse(max_msg_size=MAX_WS_BYTES, heartbeat=5.0, compress=False)
     await ws.prepare(request)
     client = Client(ws, car.connect("ws"))
@@ -960,7 +940,7 @@ async def websocket(request: web.Request) -> web.StreamResponse:
 
 def make_app(car: Car, token: str) -> web.Application:
     # client_max_size: a bound for aiohttp's own readers; the routes read bodies with _body
-    app = web.Application(middlewares=[bodies, access], client_max_size=MAX_REVIEW_BODY)
+    app = web.Application(middlewares=[bodies, refusals, access], client_max_size=MAX_REVIEW_BODY)
     app[SITE] = Site(car, token)
     app.router.add_get("/", index)
     app.router.add_static("/static/", STATIC_DIR, append_version=False)

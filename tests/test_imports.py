@@ -8,6 +8,8 @@ found too: a module that names another's types depends on it.
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import rolle
@@ -142,3 +144,49 @@ def test_only_the_web_front_end_imports_aiohttp_web():
             and "web" in text.split("from aiohttp import", 1)[1].split("\n")[0]
         ):
             assert path.name == "server.py", path
+
+
+def _inline_codes(path: Path) -> list[tuple[int, str]]:
+    """String constants in `path` spelled like one of the car's codes (docstrings aside)."""
+    from rolle.car import codes
+
+    known = set(codes.REFUSALS) | set(codes.FAILSAFES)
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    docstrings = {
+        id(node.body[0].value)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+        and node.body
+        and isinstance(node.body[0], ast.Expr)
+        and isinstance(node.body[0].value, ast.Constant)
+    }
+    return [
+        (node.lineno, node.value)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Constant)
+        and isinstance(node.value, str)
+        and node.value in known
+        and id(node) not in docstrings
+    ]
+
+
+def test_the_adapters_name_every_code_by_its_constant_in_rolle_car_codes():
+    paths = [ROOT / "server.py", ROOT / "mqtt.py", *sorted((ROOT / "pilot").rglob("*.py"))]
+    found = {str(p.relative_to(ROOT)): _inline_codes(p) for p in paths}
+    # The MQTT status topic's offline "reason" (docs/mqtt.md) is a word of its own, not a code.
+    found["mqtt.py"] = [hit for hit in found["mqtt.py"] if hit[1] != "shutdown"]
+    assert {p: hits for p, hits in found.items() if hits} == {}
+
+
+def test_the_inline_code_finder_finds_one(tmp_path):
+    path = tmp_path / "adapter.py"
+    path.write_text('"""Says stop_pressed."""\nX = "stop_pressed"\nY = "stop pressed"\n')
+    assert _inline_codes(path) == [(2, "stop_pressed")]
+
+
+def test_every_public_name_of_rolle_car_can_be_imported():
+    # A fresh interpreter: `codes` must load through the package, not because a test did.
+    script = "from rolle.car import *; print(sorted(n for n in dir() if not n.startswith('_')))"
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "'codes'" in out.stdout and "'Car'" in out.stdout

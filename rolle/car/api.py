@@ -214,25 +214,25 @@ class Car:
 
     # -- control messages (from a Session) --
 
-    def claim(self, session_id: str) -> None:
+    def _claim(self, session_id: str) -> None:
         self.control.claim(session_id)
 
-    def release(self, session_id: str, code: str, text: str) -> None:
+    def _release(self, session_id: str, code: str, text: str) -> None:
         self.control.release(session_id, code, text)
 
-    def drive(self, session_id: str, steering: float, throttle: float, takeover: bool) -> None:
+    def _drive(self, session_id: str, steering: float, throttle: float, takeover: bool) -> None:
         self.control.drive(session_id, steering, throttle, takeover)
 
-    def heartbeat(self, session_id: str) -> None:
+    def _heartbeat(self, session_id: str) -> None:
         self.control.heartbeat(session_id)
 
-    def set_mode(self, session_id: str, mode: str) -> None:
+    def _set_mode(self, session_id: str, mode: str) -> None:
         self.control.set_mode(session_id, mode, model_loaded=self.autopilot.model is not None)
 
-    def record(self, session_id: str, on: bool) -> None:
+    def _record(self, session_id: str, on: bool) -> None:
         if not isinstance(on, bool):
             raise Refused(codes.BAD_MESSAGE, "record needs 'on': true or false")
-        self.claim(session_id)
+        self._claim(session_id)
         if self.recorder is None:
             raise Refused(codes.RECORDING_FAILED, "recording is not available")
         if not on:
@@ -251,11 +251,11 @@ class Car:
                 f"cannot start recording: {exc.strerror or exc}",
             ) from None
 
-    def set_autopilot_throttle(self, session_id: str, value: float) -> None:
+    def _set_autopilot_throttle(self, session_id: str, value: float) -> None:
         self.control.set_autopilot_throttle(session_id, value)
 
-    def mark_lap(self, session_id: str) -> None:
-        self.claim(session_id)
+    def _mark_lap(self, session_id: str) -> None:
+        self._claim(session_id)
         lap = self.laps.mark()
         if lap is not None:
             log.info("lap %d: %.2f s", len(self.laps.marks) - 1, lap)
@@ -271,10 +271,10 @@ class Car:
             }
         )
 
-    def reset_sim(self, session_id: str) -> None:
+    def _reset_sim(self, session_id: str) -> None:
         if self.sim is None:
             raise Refused(codes.NOT_SIM, "reset is only for the simulator")
-        self.claim(session_id)
+        self._claim(session_id)
         self.sim.reset()
 
     def stop(self, source: str = "", text: str = "stop pressed") -> None:
@@ -286,7 +286,7 @@ class Car:
     def calibration(self) -> dict:
         return calibration.as_answer(self.cfg, self.config_file)
 
-    def calibrate(
+    def _calibrate(
         self, session_id: str, steering: dict | None, throttle: dict | None, confirm: bool
     ) -> dict:
         """Live calibration from the page: new pulse points, applied at once to the wheels."""
@@ -295,8 +295,8 @@ class Car:
         self.control.calibrate(session_id, new)
         return self.calibration()
 
-    async def save_calibration(self, session_id: str) -> str:
-        self.claim(session_id)
+    async def _save_calibration(self, session_id: str) -> str:
+        self._claim(session_id)
         path = await calibration.save(self.cfg, self.config_file)
         log.info("calibration saved to %s", path)
         return path

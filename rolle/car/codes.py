@@ -28,6 +28,10 @@ STORAGE = "storage"  # disk full, no file handles, a read-only data directory
 BUSY = "busy"  # would slow a car that drives, or touches a run being recorded
 NOT_FOUND = "not_found"
 NOTHING_TO_UNDO = "nothing_to_undo"  # a run's exclusions have no earlier state to go back to
+# HTTP's own refusals, before any request reaches the car
+UNAUTHORIZED = "unauthorized"  # 401: no or a wrong token
+FORBIDDEN_ORIGIN = "forbidden_origin"  # 403: a request from another site
+TOO_LARGE = "too_large"  # 413: a body over its route's limit
 
 # -- failsafe notices: the car was stopped --
 STOP_PRESSED = "stop_pressed"
@@ -58,6 +62,9 @@ REFUSALS = (
     BUSY,
     NOT_FOUND,
     NOTHING_TO_UNDO,
+    UNAUTHORIZED,
+    FORBIDDEN_ORIGIN,
+    TOO_LARGE,
 )
 FAILSAFES = (
     STOP_PRESSED,

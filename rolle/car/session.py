@@ -14,36 +14,36 @@ class Session:
         self.id = session_id
 
     def drive(self, steering: float, throttle: float, takeover: bool = False) -> None:
-        self._car.drive(self.id, steering, throttle, takeover)
+        self._car._drive(self.id, steering, throttle, takeover)
 
     def heartbeat(self) -> None:
-        self._car.heartbeat(self.id)
+        self._car._heartbeat(self.id)
 
     def set_mode(self, mode: str) -> None:
-        self._car.set_mode(self.id, mode)
+        self._car._set_mode(self.id, mode)
 
     def record(self, on: bool) -> None:
-        self._car.record(self.id, on)
+        self._car._record(self.id, on)
 
     def set_autopilot_throttle(self, value: float) -> None:
-        self._car.set_autopilot_throttle(self.id, value)
+        self._car._set_autopilot_throttle(self.id, value)
 
     def mark_lap(self) -> None:
-        self._car.mark_lap(self.id)
+        self._car._mark_lap(self.id)
 
     def reset_sim(self) -> None:
-        self._car.reset_sim(self.id)
+        self._car._reset_sim(self.id)
 
     def calibrate(
         self, steering: dict | None, throttle: dict | None, confirm_throttle: bool = False
     ) -> dict:
-        return self._car.calibrate(self.id, steering, throttle, confirm_throttle)
+        return self._car._calibrate(self.id, steering, throttle, confirm_throttle)
 
     async def save_calibration(self) -> str:
-        return await self._car.save_calibration(self.id)
+        return await self._car._save_calibration(self.id)
 
     async def activate_model(self, name: str) -> None:
-        self._car.claim(self.id)
+        self._car._claim(self.id)
         await self._car.activate_model(name)
 
     def stop(self, text: str = "stop pressed") -> None:
@@ -51,7 +51,7 @@ class Session:
 
     def release(self, code: str, text: str) -> None:
         """The link is gone or gave up control: neutral at once if it held control."""
-        self._car.release(self.id, code, text)
+        self._car._release(self.id, code, text)
 
     def close(self, code: str = codes.PILOT_DISCONNECTED, text: str = "pilot disconnected") -> None:
         self.release(code, text)

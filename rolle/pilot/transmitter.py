@@ -27,6 +27,7 @@ from collections.abc import Callable
 
 import aiohttp
 
+from rolle.car import codes
 from rolle.errors import UserError
 from rolle.pilot.protocol import Status
 from rolle.pilot.session import PilotSession, notice_text, open_serial, refusal_text
@@ -323,7 +324,7 @@ class WebsocketCar:
                 self._show(notice_text(code, "Recording stopped"))
         elif kind == "error":
             self._show(short_error(code, str(msg.get("error", ""))))
-            if code == "stop_latched":
+            if code == codes.STOP_LATCHED:
                 self._latch_notice = True
         elif kind == "failsafe":
             self._show(notice_text(code, "Car failsafe"))
