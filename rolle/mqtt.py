@@ -614,11 +614,11 @@ class Bridge:
             await client.publish(topic, jpeg)
             return True
 
-        self.car.viewers += 1  # the daemon encodes JPEGs only while someone watches
+        unwatch = self.car.watch()  # the daemon encodes JPEGs only while someone watches
         try:
             await self._paced(self.cfg.camera_hz, self.car.view, send)
         finally:
-            self.car.viewers -= 1
+            unwatch()
 
 
 def _check_cancel() -> None:

@@ -27,7 +27,7 @@ from aiohttp.http_exceptions import HttpProcessingError
 from rolle.car import Car, Refused, Session, codes, command_value
 from rolle.errors import UserError
 from rolle.jobs import JobBusy, Jobs
-from rolle.modelstore import MAX_MODEL_BYTES, ModelNotFound
+from rolle.modelstore import MAX_MODEL_BYTES
 from rolle.netguard import NetGuard
 from rolle.pipeline import review, scoring
 from rolle.readers import (
@@ -328,21 +328,21 @@ async def status(request: web.Request) -> web.Response:
 
 
 async def runs_list(request: web.Request) -> web.Response:
-    return web.json_response(await _car(request).runs.list())
+    return web.json_response(await _car(request).list_runs())
 
 
 async def run_details(request: web.Request) -> web.Response:
     car = _car(request)
     run_id = request.match_info["id"]
-    run_dir = car.runs.path(run_id)
+    run_dir = car.run_path(run_id)
     reader = request.app[READER]
-    body = await _read(reader.details(car.runs.data_dir, run_id, run_dir, car.runs.busy(run_id)))
+    body = await _read(reader.details(car.data_dir, run_id, run_dir, car.run_busy(run_id)))
     return web.Response(body=body, content_type="application/json")
 
 
 async def run_zip(request: web.Request) -> web.StreamResponse:
     run_id = request.match_info["id"]
-    chunks = _car(request).runs.zip_chunks(run_id)
+    chunks = _car(request).run_zip(run_id)
     resp = web.StreamResponse(
         headers={
             "Content-Type": "application/zip",
@@ -367,7 +367,7 @@ async def run_zip(request: web.Request) -> web.StreamResponse:
 
 async def run_delete(request: web.Request) -> web.Response:
     run_id = request.match_info["id"]
-    await _car(request).runs.delete(run_id)
+    await _car(request).delete_run(run_id)
     return web.json_response({"deleted": run_id})
 
 
@@ -383,7 +383,7 @@ FRAME_CACHE = "private, max-age=86400"  # a recorded frame never changes
 def _review_run(request: web.Request) -> str:
     run_id = request.match_info["id"]
     try:
-        _car(request).runs.path(run_id)
+        _car(request).run_path(run_id)
     except Refused as exc:
         raise HttpRefused(exc.code, exc.text, 404) from None
     return run_id
@@ -420,7 +420,7 @@ async def _read(work):
 
 async def _run_log(request: web.Request) -> tuple[Path, review.RunLog]:
     """The folder of the request's run and its parsed log."""
-    run_dir = _car(request).runs.path(_review_run(request))
+    run_dir = _car(request).run_path(_review_run(request))
     return run_dir, await _read(request.app[READER].log(run_dir))
 
 
@@ -464,8 +464,7 @@ async def run_frame(request: web.Request) -> web.StreamResponse:
 def _idle_run(request: web.Request) -> str:
     """The run named in the path, which must not be recording (its run.json is rewritten then)."""
     run_id = _review_run(request)
-    if _car(request).runs.busy(run_id):
-        raise Refused(codes.BUSY, "that run is being recorded; stop recording first")
+    _car(request).check_run_idle(run_id)
     return run_id
 
 
@@ -475,14 +474,14 @@ async def run_set_excluded(request: web.Request) -> web.Response:
     if "ranges" not in body:
         raise Refused(codes.BAD_MESSAGE, "the body needs 'ranges': [[first, last], ...]")
     _run_dir, log = await _run_log(request)
-    data_dir = _car(request).runs.data_dir
+    data_dir = _car(request).data_dir
     return await _change_excluded(review.set_excluded, data_dir, run_id, log, body["ranges"])
 
 
 async def run_undo_excluded(request: web.Request) -> web.Response:
     run_id = _idle_run(request)
     _run_dir, log = await _run_log(request)
-    return await _change_excluded(review.undo_excluded, _car(request).runs.data_dir, run_id, log)
+    return await _change_excluded(review.undo_excluded, _car(request).data_dir, run_id, log)
 
 
 async def _change_excluded(change, *args) -> web.Response:
@@ -507,29 +506,18 @@ async def run_score(request: web.Request) -> web.Response:
     name = body.get("model")
     if not isinstance(name, str) or not name:
         raise Refused(codes.BAD_MESSAGE, "the body needs 'model': the name of a model")
-    try:
-        model_path = car.models.path(name)
-    except ModelNotFound:
-        raise Refused(codes.MODEL_NOT_FOUND, f"no model named {name!r}") from None
-    if car.runs.busy(run_id):
-        raise Refused(codes.BUSY, "that run is being recorded; stop recording first")
-
-    def may_run() -> bool:  # checked by the job between batches, from its thread
-        return car.mode != "autonomous"
-
-    if not may_run():
-        raise Refused(
-            codes.BUSY, "the car is driving autonomously; score when it is back in manual"
-        )
-    run_dir = car.runs.path(run_id)
+    model_path = car.model_path(name)
+    car.check_run_idle(run_id)
+    car.check_may_score()
+    run_dir = car.run_path(run_id)
 
     def work(job) -> dict:
         # The model runs in a sandbox process of its own, never in the daemon.
-        with car.models.scorer(model_path, stopping=job.stopping) as model:
+        with car.scorer(model_path, stopping=job.stopping) as model:
             return scoring.score_run_dir(run_dir, model, progress=job.report, gate=job.gate)
 
     try:
-        job = request.app[JOBS].start("score", (run_id, name), work, may_run)
+        job = request.app[JOBS].start("score", (run_id, name), work, car.may_read_runs)
     except JobBusy as exc:
         raise Refused(codes.BUSY, str(exc)) from None
     return web.json_response({"job": job.id}, status=202)
@@ -565,7 +553,7 @@ async def job_status(request: web.Request) -> web.Response:
 
 async def _models(car: Car) -> list[dict]:
     """The listing reads each model file's header once per version: in a thread."""
-    return await asyncio.to_thread(car.models.list)
+    return await car.list_models()
 
 
 async def models_list(request: web.Request) -> web.Response:
@@ -610,8 +598,8 @@ async def models_upload(request: web.Request) -> web.Response:
         raise Refused(codes.STORAGE, f"could not store the model: {exc.strerror or exc}") from None
     finally:
         if staged is not None:
-            car.models.discard(staged)
-    active = name == car.models.active  # a new version of the active model is loaded at once
+            car.discard_upload(staged)
+    active = name == car.active_model  # a new version of the active model is loaded at once
     return web.json_response(
         {"name": name, "active": active, "models": await _models(car)}, status=201
     )
@@ -915,7 +903,7 @@ async def websocket(request: web.Request) -> web.StreamResponse:
     clients = request.app[SITE].clients
     clients.add(client)
     unsubscribe = car.subscribe(client.send)
-    car.viewers += 1
+    unwatch = car.watch()
     client.send(car.hello(client.session))
     sender = asyncio.create_task(
         _sender(car, client, request.app[SITE].telemetry), name=f"sender-{client.session.id}"
@@ -928,7 +916,7 @@ async def websocket(request: web.Request) -> web.StreamResponse:
     finally:
         clients.discard(client)
         unsubscribe()
-        car.viewers -= 1
+        unwatch()
         client.session.close(codes.PILOT_DISCONNECTED, "pilot disconnected")
         sender.cancel()
         await asyncio.gather(sender, return_exceptions=True)
@@ -951,7 +939,7 @@ def make_app(car: Car, token: str) -> web.Application:
     app.router.add_delete("/api/runs/{id}", run_delete)
     app[JOBS] = Jobs()
     app.on_cleanup.append(_close_jobs)
-    app[READER] = RunReader(_reader_limits(car), may_run=lambda: car.mode != "autonomous")
+    app[READER] = RunReader(_reader_limits(car), may_run=car.may_read_runs)
     app.on_cleanup.append(_close_reader)
     app.router.add_get("/api/runs/{id}/log", run_log)
     app.router.add_get("/api/runs/{id}/frames/{n}", run_frame)

@@ -190,3 +190,46 @@ def test_every_public_name_of_rolle_car_can_be_imported():
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "'codes'" in out.stdout and "'Car'" in out.stdout
+
+
+CAR_INSIDES = {"runs", "models", "recorder", "wheels", "control", "autopilot", "autonomy", "links"}
+
+
+def _reaches_into_the_car(path: Path) -> list[tuple[int, str]]:
+    """`car.X` (or `self.car.X`) for one of the car's insides or a private name, and any
+    change of a car attribute (`car.viewers += 1`)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+
+    def is_car(node: ast.AST) -> bool:
+        return (isinstance(node, ast.Name) and node.id == "car") or (
+            isinstance(node, ast.Attribute) and node.attr == "car"
+        )
+
+    found = []
+    for node in ast.walk(tree):
+        inside = CAR_INSIDES | {"mode"}
+        if (
+            isinstance(node, ast.Attribute)
+            and is_car(node.value)
+            and (node.attr in inside or node.attr.startswith("_"))
+        ):
+            found.append((node.lineno, node.attr))
+        if isinstance(node, ast.AugAssign | ast.Assign):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            for t in targets:
+                if isinstance(t, ast.Attribute) and is_car(t.value):
+                    found.append((node.lineno, f"{t.attr} changed"))
+    return sorted(set(found))
+
+
+def test_the_adapters_use_only_the_cars_public_api():
+    # rolle/pilot/session.py's `car` is the Pilot's view of a remote car, not a Car.
+    paths = [ROOT / "server.py", ROOT / "mqtt.py", ROOT / "pilot" / "local.py"]
+    found = {p.name: _reaches_into_the_car(p) for p in paths}
+    assert {name: hits for name, hits in found.items() if hits} == {}
+
+
+def test_the_reach_finder_finds_a_reach(tmp_path):
+    path = tmp_path / "adapter.py"
+    path.write_text("car.runs.path(x)\nself.car.viewers += 1\ncar.snapshot()\nif car.mode: pass\n")
+    assert _reaches_into_the_car(path) == [(1, "runs"), (2, "viewers changed"), (4, "mode")]

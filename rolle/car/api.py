@@ -19,7 +19,7 @@ import asyncio
 import collections
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from rolle import __version__
@@ -95,7 +95,7 @@ class Car:
         self.links: dict[str, dict] = {}  # link state by name ("mqtt"), shown on the page
         self.telemetry: Latest[dict] = Latest()
         self.view: Latest[tuple[bytes | None, dict]] = Latest()  # JPEG + telemetry, for viewers
-        self.viewers = 0  # adapters count their viewers; JPEGs are encoded only while > 0
+        self._viewers = 0  # adapters count their viewers; JPEGs are encoded only while > 0
         self.camera_fps = FpsMeter()
         self.fatal: asyncio.Future | None = None  # set when the daemon must exit non-zero
         self._sessions: dict[str, Session] = {}
@@ -134,6 +134,64 @@ class Car:
     @property
     def autopilot_throttle(self) -> float:
         return self.control.autopilot_throttle
+
+    @property
+    def viewers(self) -> int:
+        """How many watch the camera (the daemon encodes JPEGs only while someone does)."""
+        return self._viewers
+
+    def watch(self) -> Callable[[], None]:
+        """One more viewer of the camera, until the returned call (made once) ends it."""
+        self._viewers += 1
+        ended = False
+
+        def unwatch() -> None:
+            nonlocal ended
+            if not ended:
+                ended = True
+                self._viewers -= 1
+
+        return unwatch
+
+    def may_read_runs(self) -> bool:
+        """The scoring gate: heavy run work (scoring, parsing logs) waits while the model
+        drives, so that it never slows a car that drives itself."""
+        return self.mode != "autonomous"
+
+    def check_may_score(self) -> None:
+        if not self.may_read_runs():
+            raise Refused(
+                codes.BUSY, "the car is driving autonomously; score when it is back in manual"
+            )
+
+    # -- runs --
+
+    @property
+    def data_dir(self) -> Path:
+        """Where the runs are kept."""
+        return self.runs.data_dir
+
+    async def list_runs(self) -> list[dict]:
+        return await self.runs.list()
+
+    def run_path(self, run_id: str) -> Path:
+        """The folder of a run; Refused (`not_found`) for an unknown or unsafe id."""
+        return self.runs.path(run_id)
+
+    def run_busy(self, run_id: str) -> bool:
+        """True while the run is being recorded."""
+        return self.runs.busy(run_id)
+
+    def check_run_idle(self, run_id: str) -> None:
+        if self.run_busy(run_id):
+            raise Refused(codes.BUSY, "that run is being recorded; stop recording first")
+
+    def run_zip(self, run_id: str) -> Iterator[bytes]:
+        """The run as zip chunks; each `next()` reads files, so call it in a thread."""
+        return self.runs.zip_chunks(run_id)
+
+    async def delete_run(self, run_id: str) -> None:
+        await self.runs.delete(run_id)
 
     # -- links --
 
@@ -304,11 +362,7 @@ class Car:
     # -- models --
 
     async def activate_model(self, name: str) -> None:
-        try:
-            path = self.models.path(name)
-        except KeyError:
-            raise Refused(codes.MODEL_NOT_FOUND, f"no model named {name!r}") from None
-        await self.use_model(path)
+        await self.use_model(self.model_path(name))
 
     async def use_model(self, path: Path) -> None:
         """Start a model's sandbox process (which validates it), then give it the autopilot;
@@ -322,6 +376,27 @@ class Car:
         self.control.model_given()
         log.info("model %s active (process %d)", model.name, model.pid)
         self.notice({"type": "model", "model": model.name})
+
+    @property
+    def active_model(self) -> str | None:
+        return self.models.active
+
+    async def list_models(self) -> list[dict]:
+        """The models (shipped and uploaded); the listing reads files, so in a thread."""
+        return await asyncio.to_thread(self.models.list)
+
+    def model_path(self, name: str) -> Path:
+        try:
+            return self.models.path(name)
+        except KeyError:
+            raise Refused(codes.MODEL_NOT_FOUND, f"no model named {name!r}") from None
+
+    def scorer(self, path: Path, stopping: Callable[[], bool]):
+        """A model in a sandbox process of its own, to score runs with (a context manager)."""
+        return self.models.scorer(path, stopping=stopping)
+
+    def discard_upload(self, staged: Path) -> None:
+        self.models.discard(staged)
 
     def stage_upload(self, filename: str) -> Path:
         """Where an upload is written while it arrives (beside the models, under its name)."""
