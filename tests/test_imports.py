@@ -233,3 +233,27 @@ def test_the_reach_finder_finds_a_reach(tmp_path):
     path = tmp_path / "adapter.py"
     path.write_text("car.runs.path(x)\nself.car.viewers += 1\ncar.snapshot()\nif car.mode: pass\n")
     assert _reaches_into_the_car(path) == [(1, "runs"), (2, "viewers changed"), (4, "mode")]
+
+
+def _private_imports(name: str, path: Path) -> list[str]:
+    """`from rolle.x import _y` in module `name`, for another module's private `_y`."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("rolle"):
+            found += [
+                f"{node.module}.{a.name}"
+                for a in node.names
+                if a.name.startswith("_") and not a.name.startswith("__") and node.module != name
+            ]
+    return found
+
+
+def test_no_module_imports_another_modules_private_name():
+    found = {name: _private_imports(name, path) for name, path in _modules().items()}
+    assert {name: hits for name, hits in found.items() if hits} == {}
+
+
+def test_the_private_import_finder_finds_one(tmp_path):
+    path = tmp_path / "m.py"
+    path.write_text("from rolle.hw.camera import _Pacer, rotate\nfrom rolle.m import _own\n")
+    assert _private_imports("rolle.m", path) == ["rolle.hw.camera._Pacer"]

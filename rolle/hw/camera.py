@@ -74,7 +74,7 @@ class Capture:
         self.source.close()
 
 
-class _Pacer:
+class Pacer:
     """Sleeps so that reads come at a steady rate on a fixed time grid.
 
     A read that comes a little late (a busy core) is caught up on the next ones, so
@@ -102,7 +102,7 @@ class PatternCamera:
 
     def __init__(self, width: int = 320, height: int = 240, fps: float = 32.0, paced: bool = True):
         self.width, self.height, self.fps = width, height, fps
-        self._pacer = _Pacer(fps) if paced else None
+        self._pacer = Pacer(fps) if paced else None
         self._n = 0
         yy, xx = np.mgrid[0:height, 0:width]
         self._base = np.dstack(

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from rolle.config import Config
-from rolle.hw.camera import _Pacer, rotate
+from rolle.hw.camera import Pacer, rotate
 from rolle.hw.fakebus import FakeBus
 from rolle.sim.camera import CameraModel, Renderer
 from rolle.sim.car import Car, CarParams, PwmInputs
@@ -404,18 +404,18 @@ class SimCamera:
         self.rotation = cam.rotation
         self.rows: tuple[int, int] | None = None  # upright rows to render; None: all
         self.clock_origin = time.time()
-        self._pacer: _Pacer | None = None
+        self._pacer: Pacer | None = None
         self._last: float | None = None
 
     def open(self) -> None:
-        self._pacer = _Pacer(self.fps) if self.realtime else None
+        self._pacer = Pacer(self.fps) if self.realtime else None
         self._last = None
         self.sim.prepare()
 
     def read(self) -> tuple[np.ndarray, float, dict]:
         if self.realtime:
             if self._pacer is None:
-                self._pacer = _Pacer(self.fps)
+                self._pacer = Pacer(self.fps)
             self._pacer.wait()
             now = time.perf_counter()
             if self._last is not None:

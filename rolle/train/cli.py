@@ -59,7 +59,7 @@ def install_hint() -> str:
     )
 
 
-def _require_training_extra() -> None:
+def require_training_extra() -> None:
     missing = []
     for name in ("torch", "onnx"):
         try:
@@ -70,7 +70,7 @@ def _require_training_extra() -> None:
         raise UserError(f"rolle train needs {' and '.join(missing)}: {install_hint()}")
 
 
-def _out_path(text: str) -> Path:
+def out_path(text: str) -> Path:
     out = Path(text)
     if out.suffix != ".onnx":
         raise UserError(f"--out {text}: the model file must end in .onnx")
@@ -180,7 +180,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def train_command(args) -> int:
-    _require_training_extra()
+    require_training_extra()
     import torch
 
     from rolle.train import device as devices
@@ -192,7 +192,7 @@ def train_command(args) -> int:
     from rolle.train.trainer import Settings, train
 
     cfg = load(getattr(args, "config", None))
-    out = _out_path(args.out)
+    out = out_path(args.out)
     device = devices.pick(getattr(args, "device", "auto"))
     settings = Settings(
         epochs=args.epochs,

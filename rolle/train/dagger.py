@@ -452,7 +452,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def dagger_command(args) -> int:
     from rolle.pipeline.model import validate_model
     from rolle.sim.track import load_track
-    from rolle.train.cli import _out_path, _require_training_extra
+    from rolle.train.cli import out_path, require_training_extra
 
     if args.rounds < 1:
         raise UserError(f"--rounds must be at least 1, got {args.rounds}")
@@ -462,13 +462,13 @@ def dagger_command(args) -> int:
     validate_model(args.model, threads=cfg.autopilot.threads)
     if not str(args.out).endswith(".onnx"):
         raise UserError(f"--out {args.out}: the model file must end in .onnx")
-    _require_training_extra()
+    require_training_extra()
     if args.data:
         from rolle.pipeline.importers import open_sources
 
         for run in open_sources(args.data):  # a bad run is a one-line error before any drive
             run.close()
-    out = _out_path(args.out)
+    out = out_path(args.out)
     settings = TrainSettings(
         epochs=args.epochs,
         samples_per_epoch=args.samples_per_epoch,
