@@ -41,4 +41,6 @@ if ! "$PY" -c "import torch" 2>/dev/null; then
 fi
 "${PIP[@]}" -e ".[dev,train]"
 "$PY" -m ruff check rolle tests bench
+# Types: the car, the hardware and the data work ([tool.mypy] in pyproject.toml).
+"$PY" -m mypy
 exec "$PY" -m pytest -q "$@"

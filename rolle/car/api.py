@@ -21,6 +21,7 @@ import logging
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 from rolle import __version__
 from rolle.car import calibration, codes
@@ -90,7 +91,7 @@ class Car:
             fatal=self._fatal,
         )
         self.autopilot = Autopilot()
-        self.recorder = None  # rolle.recording.Recorder, bound by the daemon
+        self.recorder: Any = None  # rolle.recording.Recorder, bound by the daemon
         self.laps = LapTimer()
         self.links: dict[str, dict] = {}  # link state by name ("mqtt"), shown on the page
         self.telemetry: Latest[dict] = Latest()

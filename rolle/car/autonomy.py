@@ -10,6 +10,7 @@ A session runs from the moment autonomous mode starts until it ends. Each takeov
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 SECONDS_PER_INTERVENTION = 6.0
@@ -54,8 +55,8 @@ class Session:
 
 @dataclass
 class AutonomyCounter:
-    clock: object = time.monotonic
-    wall: object = time.time
+    clock: Callable[[], float] = time.monotonic
+    wall: Callable[[], float] = time.time
     current: Session | None = None
     last: Session | None = None
 
@@ -113,7 +114,7 @@ class AutonomyCounter:
 class LapTimer:
     """Laps marked by hand (a page key or the Pilot's long press) on the real car."""
 
-    clock: object = time.monotonic
+    clock: Callable[[], float] = time.monotonic
     marks: list[float] = field(default_factory=list)
 
     def mark(self) -> float | None:

@@ -48,6 +48,8 @@ class Autopilot:
         """Steering for an upright frame. Raises on a model failure, ModelStalled on a hang.
         A model whose process died is dropped (`model` becomes None)."""
         model = self.model
+        if model is None:
+            raise ModelReplaced  # dropped or replaced since the caller looked: no answer
         started = time.perf_counter()
         try:
             prediction = await model.steer(image)

@@ -86,7 +86,7 @@ class Pacer:
 
     def __init__(self, fps: float) -> None:
         self.period = 1.0 / fps
-        self.next = None
+        self.next: float | None = None
 
     def wait(self) -> None:
         now = time.perf_counter()
@@ -94,7 +94,7 @@ class Pacer:
             self.next = now
         elif now < self.next:
             time.sleep(self.next - now)
-        self.next += self.period
+        self.next = self.next + self.period
 
 
 class PatternCamera:
@@ -144,7 +144,7 @@ class OpenCVCamera:
     def __init__(self, device: str = "0", width: int = 320, height: int = 240, fps: float = 32.0):
         self.device = int(device) if str(device).isdigit() else device
         self.width, self.height, self.fps = width, height, fps
-        self._cap = None
+        self._cap: Any = None  # cv2.VideoCapture once open
 
     def open(self) -> None:
         cap = cv2.VideoCapture(
@@ -205,7 +205,7 @@ class PiCamera:
 
     def open(self) -> None:
         try:
-            from picamera2 import Picamera2  # type: ignore[import-not-found]
+            from picamera2 import Picamera2
         except ImportError:
             raise CameraError(
                 "picamera2 is not importable: sudo apt install python3-picamera2, and create the venv "

@@ -12,6 +12,7 @@ from __future__ import annotations
 import errno
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from rolle.hw import pca9685 as chip
@@ -108,7 +109,7 @@ class FakeBus:
         self._lock = threading.Lock()
         self._fail_next: list[OSError] = []
         self._fail_always: OSError | None = None
-        self._listeners = []
+        self._listeners: list[Callable[[Write], None]] = []
 
     # -- fault injection --
     def fail_next(self, count: int = 1, exc: OSError | None = None) -> None:

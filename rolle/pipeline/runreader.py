@@ -79,12 +79,14 @@ class Run:
     def has_image(self, sample: Sample) -> bool:
         if self._zip is not None:
             return self._prefix + sample.image in self._names
-        return (self._root / sample.image).is_file()
+        return self._root is not None and (self._root / sample.image).is_file()
 
     def image_bytes(self, sample: Sample) -> bytes:
         try:
             if self._zip is not None:
                 return self._zip.read(self._prefix + sample.image)
+            if self._root is None:
+                raise FileNotFoundError(sample.image)
             return (self._root / sample.image).read_bytes()
         except (KeyError, FileNotFoundError):
             raise RunError(
@@ -204,7 +206,8 @@ def parse_columns(
     joined = {n: list(chain(getattr(p, n) for p in parts)) for n in names}
     six_columns = parts[0].predicted is None
     return Columns(
-        **joined, predicted=None if six_columns else list(chain(p.predicted for p in parts))
+        **joined,
+        predicted=None if six_columns else list(chain(p.predicted or [] for p in parts)),
     )
 
 

@@ -183,7 +183,7 @@ def unreadable_details(p: Path, info: dict, error: str) -> dict:
 
 def recover_interrupted(data_dir: Path) -> list[str]:
     """Runs cut off by a crash or power loss: count what survived, and mark them interrupted."""
-    recovered = []
+    recovered: list[str] = []
     root = runs_dir(data_dir)
     if not root.is_dir():
         return recovered
@@ -260,7 +260,7 @@ def zip_members(p: Path) -> list[tuple[Path, str]]:
 def iter_zip(p: Path, chunk: int = CHUNK) -> Iterator[bytes]:
     """The run folder as a zip, in chunks, in constant memory. Stored (JPEGs do not shrink), zip64-ready."""
     sink = _Sink()
-    with zipfile.ZipFile(sink, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+    with zipfile.ZipFile(sink, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:  # type: ignore[call-overload]  # _Sink writes and tells, as zipfile needs
         for path, arcname in zip_members(p):
             try:
                 info = zipfile.ZipInfo.from_file(path, arcname)
