@@ -185,11 +185,21 @@ def test_the_inline_code_finder_finds_one(tmp_path):
 
 
 def test_every_public_name_of_rolle_car_can_be_imported():
+    import rolle.car
+
     # A fresh interpreter: `codes` must load through the package, not because a test did.
     script = "from rolle.car import *; print(sorted(n for n in dir() if not n.startswith('_')))"
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "'codes'" in out.stdout and "'Car'" in out.stdout
+    assert sorted(rolle.car.__all__) == sorted([*rolle.car._NAMES, "codes"])
+    tree = ast.parse((ROOT / "car" / "__init__.py").read_text(encoding="utf-8"))
+    (value,) = [
+        n.value
+        for n in tree.body
+        if isinstance(n, ast.Assign) and any(getattr(t, "id", "") == "__all__" for t in n.targets)
+    ]
+    assert isinstance(value, ast.List) and all(isinstance(e, ast.Constant) for e in value.elts)
 
 
 CAR_INSIDES = {"runs", "models", "recorder", "wheels", "control", "autopilot", "autonomy", "links"}

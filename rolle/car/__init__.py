@@ -16,7 +16,9 @@ _NAMES = {
     "Refused": "rolle.car.codes",
 }
 
-__all__ = [*_NAMES, "codes"]
+# A literal list, so that tools that read it without running it (type checkers, IDEs)
+# see the names; `codes` is the submodule, found by `import *` as any submodule is.
+__all__ = ["BusFault", "Car", "Refused", "Session", "codes", "command_value"]
 
 
 def __getattr__(name: str):
