@@ -18,10 +18,10 @@ from typing import TYPE_CHECKING, Any
 
 from rolle.config import Config
 from rolle.errors import UserError
-from rolle.hw.actuators import Outputs, Steering, Throttle
+from rolle.hw.actuators import Steering, Throttle
 from rolle.hw.bus import Bus, open_smbus
-from rolle.hw.fakebus import FakeBus
 from rolle.hw.pca9685 import PCA9685
+from rolle.hw.wiring import actuators, emulated_bus, pca9685, start
 
 if TYPE_CHECKING:
     from rolle.hw.camera import CameraSource
@@ -52,12 +52,7 @@ def open_bus(cfg: Config) -> Bus:
     """smbus2 on I2C bus `hw.i2c_bus` for a real car; an emulated PCA9685 for the simulator."""
     if cfg.hw.backend == "pi":
         return open_smbus(cfg.hw.i2c_bus)
-    return FakeBus(addresses=(cfg.hw.pca9685_address,), oscillator_hz=cfg.hw.oscillator_hz)
-
-
-def pca9685(cfg: Config, bus: Bus) -> PCA9685:
-    """The driver for the configured chip on `bus` (no bus traffic yet)."""
-    return PCA9685(bus, cfg.hw.pca9685_address, cfg.hw.pwm_frequency_hz, cfg.hw.oscillator_hz)
+    return emulated_bus(cfg)
 
 
 def probe(cfg: Config, pwm: PCA9685) -> int:
@@ -75,18 +70,10 @@ def probe(cfg: Config, pwm: PCA9685) -> int:
         ) from None
 
 
-def actuators(cfg: Config, pwm: PCA9685) -> tuple[Steering, Throttle]:
-    return Steering(pwm, cfg.steering), Throttle(pwm, cfg.throttle)
-
-
 def started_actuators(cfg: Config, bus: Bus | None = None) -> tuple[Bus, Steering, Throttle]:
     """A chip started and set to neutral with the actuators on it: the simulator's tools use this."""
     bus = bus if bus is not None else open_bus(cfg)
-    pwm = pca9685(cfg, bus)
-    pwm.init()
-    steering, throttle = actuators(cfg, pwm)
-    Outputs(pwm, steering, throttle).write_neutral(1)
-    return bus, steering, throttle
+    return (bus, *start(cfg, bus))
 
 
 def open_camera(cfg: Config, bus: Bus | None = None, track: str | None = None):

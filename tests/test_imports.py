@@ -267,3 +267,10 @@ def test_the_private_import_finder_finds_one(tmp_path):
     path = tmp_path / "m.py"
     path.write_text("from rolle.hw.camera import _Pacer, rotate\nfrom rolle.m import _own\n")
     assert _private_imports("rolle.m", path) == ["rolle.hw.camera._Pacer"]
+
+
+def test_the_simulator_and_gym_do_not_import_the_composition_module():
+    graph = import_graph()
+    for module, imported in graph.items():
+        if module.startswith(("rolle.sim", "rolle.gym")):
+            assert "rolle.hardware" not in imported, module

@@ -129,3 +129,20 @@ def test_state_can_be_read_while_the_capture_thread_steps(daemon_sim):
         assert np.isfinite(st["x"])
     th.join()
     assert not errors
+
+
+def test_the_simulators_tools_always_drive_an_emulated_chip_started_at_neutral(monkeypatch):
+    import rolle.hw.bus
+    from rolle.hw.fakebus import FakeBus, pulse_us
+    from rolle.hw.wiring import emulated_actuators
+
+    def no_real_bus(n):
+        raise AssertionError("a simulation opened the real I2C bus")
+
+    monkeypatch.setattr(rolle.hw.bus, "open_smbus", no_real_bus)
+    cfg = Config().replace(hw={"backend": "pi"}, camera={"source": "opencv"})
+    bus, steering, throttle = emulated_actuators(cfg)
+    assert isinstance(bus, FakeBus)
+    assert pulse_us(bus, cfg.throttle.channel) == pytest.approx(1500, abs=5)
+    assert pulse_us(bus, cfg.steering.channel) == pytest.approx(1500, abs=5)
+    assert throttle.value == 0.0 and steering.value == 0.0

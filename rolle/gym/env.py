@@ -24,8 +24,8 @@ import numpy as np
 
 from rolle import config as configs
 from rolle.config import Config
-from rolle.hardware import started_actuators
 from rolle.hw.camera import Capture
+from rolle.hw.wiring import emulated_actuators
 from rolle.pipeline.preprocess import INPUT_SHAPE, crop_rows, preprocess
 from rolle.sim.loop import ClosedLoop
 from rolle.sim.simulator import Simulator
@@ -238,7 +238,7 @@ class TrackEnv(gym.Env):
     def _build(self, world_seed: int) -> None:
         """A simulator on a new world (built on the first frame; cached on disk after)."""
         self.close()
-        self._bus, self._steering, self._throttle = started_actuators(self.config)
+        self._bus, self._steering, self._throttle = emulated_actuators(self.config)
         self.sim = Simulator(
             self.config,
             self._bus,

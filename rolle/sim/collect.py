@@ -20,8 +20,8 @@ from rolle import config
 from rolle.cliargs import positive_float
 from rolle.config import Config
 from rolle.errors import UserError
-from rolle.hardware import started_actuators
 from rolle.hw.camera import Capture
+from rolle.hw.wiring import emulated_actuators
 from rolle.pipeline.runwriter import RunWriter, run_meta
 from rolle.sim.evaluate import track_help
 from rolle.sim.expert import SteeringNoise
@@ -45,7 +45,7 @@ class RecordedDrive:
     ) -> None:
         self.cfg = cfg
         self.source = source
-        bus, self.steering, self.throttle = started_actuators(cfg)
+        bus, self.steering, self.throttle = emulated_actuators(cfg)
         self.sim = Simulator(
             cfg,
             bus,

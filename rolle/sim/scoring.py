@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rolle.config import Config
-from rolle.hardware import started_actuators
 from rolle.hw.camera import Capture
+from rolle.hw.wiring import emulated_actuators
 from rolle.pipeline.preprocess import crop_rows
 from rolle.sim.expert import PurePursuit, SpeedProfile
 from rolle.sim.loop import Chain, ClosedLoop, LoopStats
@@ -127,7 +127,7 @@ def evaluate(
     speed_profile: bool = True,
 ) -> Result:
     """Drive `seconds` of simulated time with the expert (model None) or an ONNX model."""
-    bus, steering, throttle = started_actuators(cfg)
+    bus, steering, throttle = emulated_actuators(cfg)
     sim = Simulator(cfg, bus, track, seed=seed, realtime=False, reset_off_path=True)
     if model is None:
         driver = ExpertDriver(sim, cfg, speed_profile)
