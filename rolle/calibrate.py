@@ -200,7 +200,9 @@ class Stage:
     limit_note: str = ""  # why the limits are where they are, said when a step hits one
 
 
-class Session:
+class Dialog:
+    """The questions of `rolle calibrate`, one stage at a time, and the pulses they find."""
+
     def __init__(self, cfg: Config, rig: Rig, console: Console, hold_s: float = HOLD_S) -> None:
         self.cfg, self.rig, self.console, self.hold_s = cfg, rig, console, hold_s
 
@@ -479,7 +481,7 @@ def run_calibrate(
         )
     hw = hardware.build(cfg, bus=open_bus(cfg), camera=_NoCamera())
     rig = Rig(hw.pwm, cfg, console)
-    session = Session(cfg, rig, console, hold_s)
+    session = Dialog(cfg, rig, console, hold_s)
     updates: dict[str, dict] = {}
     try:
         with _hangup_is_interrupt():

@@ -30,7 +30,11 @@ def _iso(t: float) -> str:
 
 
 @dataclass
-class Session:
+class Stretch:
+    """One stretch of autonomous driving, from the mode's start to its end: the autonomy
+    "session" of the notices, telemetry and run.json (named apart from the car's link
+    `Session`)."""
+
     started: float  # Unix time
     started_mono: float
     interventions: int = 0
@@ -57,11 +61,11 @@ class Session:
 class AutonomyCounter:
     clock: Callable[[], float] = time.monotonic
     wall: Callable[[], float] = time.time
-    current: Session | None = None
-    last: Session | None = None
+    current: Stretch | None = None
+    last: Stretch | None = None
 
     def start(self) -> None:
-        self.current = Session(self.wall(), self.clock())
+        self.current = Stretch(self.wall(), self.clock())
 
     def end(self) -> dict | None:
         """Ends the session; returns its summary (None if none was running)."""
