@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import select
 import signal
@@ -199,7 +200,9 @@ class Stage:
     limit_note: str = ""  # why the limits are where they are, said when a step hits one
 
 
-class Session:
+class Dialog:
+    """The questions of `rolle calibrate`, one stage at a time, and the pulses they find."""
+
     def __init__(self, cfg: Config, rig: Rig, console: Console, hold_s: float = HOLD_S) -> None:
         self.cfg, self.rig, self.console, self.hold_s = cfg, rig, console, hold_s
 
@@ -255,7 +258,8 @@ class Session:
                 except ValueError:
                     self.console.say(f"  {answer!r}? type + - ++ -- a pulse in us, ok, or q")
                     continue
-                if new != new:  # NaN
+                if not math.isfinite(new):  # "nan", "inf": no pulse width
+                    self.console.say(f"  {answer!r} is not a pulse width: type a number of us")
                     continue
             if not stage.lo <= new <= stage.hi:
                 new = min(stage.hi, max(stage.lo, new))
@@ -487,7 +491,7 @@ def run_calibrate(
         )
     hw = hardware.build(cfg, bus=open_bus(cfg), camera=_NoCamera())
     rig = Rig(hw.pwm, cfg, console)
-    session = Session(cfg, rig, console, hold_s)
+    session = Dialog(cfg, rig, console, hold_s)
     updates: dict[str, dict] = {}
     try:
         with _hangup_is_interrupt():
