@@ -43,13 +43,15 @@ class Job:
     kind: str
     key: tuple
     may_run: Callable[[], bool]
-    state: str = "running"  # running | done | error
+    state: str = "running"  # running | done | error | cancelled
     progress: float = 0.0
     paused: bool = False
     result: dict | None = None
     error: str | None = None
     started: float = field(default_factory=time.time)
     finished: float | None = None
+    detail: dict = field(default_factory=dict)  # a kind's own live fields (a training's loss)
+    cancelled: bool = False
     _stop: threading.Event = field(default_factory=threading.Event)
 
     def report(self, done: int, total: int) -> None:
@@ -76,6 +78,7 @@ class Job:
             "progress": round(self.progress, 4),
             "paused": self.paused,
         }
+        body.update(self.detail)
         if self.result is not None:
             body["result"] = self.result
         if self.error is not None:
@@ -128,13 +131,35 @@ class Jobs:
             job = self._jobs.get(job_id)
         return None if job is None else job.as_dict()
 
+    def running(self, kind: str | None = None) -> dict | None:
+        """The running job (of `kind`, if given), or None."""
+        with self._lock:
+            for job in self._jobs.values():
+                if job.state == "running" and kind in (None, job.kind):
+                    return job.as_dict()
+        return None
+
+    def cancel(self, job_id: str) -> dict | None:
+        """Stop a running job at its next step (a finished one stays as it ended); None if unknown."""
+        with self._lock:
+            job = self._jobs.get(job_id)
+        if job is None:
+            return None
+        if job.state == "running":
+            job.cancelled = True
+            job._stop.set()
+        return job.as_dict()
+
     def _run(self, job: Job, work: Callable[[Job], dict]) -> None:
         _lower_priority(self.nice)
         try:
             job.gate()
             result = work(job)
         except Cancelled:
-            job.error, job.state = "stopped: the daemon is shutting down", "error"
+            if job.cancelled:
+                job.error, job.state = "cancelled", "cancelled"
+            else:
+                job.error, job.state = "stopped: the daemon is shutting down", "error"
         except UserError as exc:  # a model that does not load, a run that cannot be read
             job.error, job.state = str(exc), "error"
         except Exception as exc:  # a bug: say so on the page and in the log, keep the car

@@ -38,6 +38,7 @@ from rolle.resources import DEFAULT_MODEL, builtin_models_dir
 from rolle.sandbox.client import Limits, SandboxedModel
 from rolle.sandbox.scoring import ScoringModel
 from rolle.threads import OwnThread
+from rolle.train import card as cards
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}\.onnx$")
 MAX_MODEL_BYTES = 64 * 1024 * 1024
@@ -155,6 +156,7 @@ class ModelStore:
                     "created": info["metadata"].get("rolle.created"),
                     "outputs": info["outputs"],
                     "validation": self._validation(p),
+                    "card": self._card(p, info, st.st_size, name in builtin),
                 }
             )
         return out
@@ -172,6 +174,14 @@ class ModelStore:
                 self._info.clear()
             self._info[key] = info
         return info
+
+    @staticmethod
+    def _card(path: Path, info: dict, size: int, builtin: bool) -> dict:
+        """The card kept beside the model, else what the file itself says (`known`)."""
+        card = cards.read(cards.card_path(path))
+        if card is None:
+            return cards.known(info, size, builtin)
+        return card | {"bytes": size}
 
     def _validation(self, path: Path) -> dict | None:
         """What the validator reported for this very file, or None: not validated since start."""
@@ -202,6 +212,8 @@ class ModelStore:
             )
         resolved = str(path.resolve())
         path.unlink()
+        with contextlib.suppress(OSError):
+            cards.card_path(path).unlink()
         for key in [k for k in self._validated if k[0] == resolved]:
             self._validated.pop(key, None)
 
@@ -330,7 +342,14 @@ class ModelStore:
         await self.validate(staged)
         dest = self.dir / staged.name
         report = self._validated.get(self._identity(staged))
+        card, dest_card = cards.card_path(staged), cards.card_path(dest)
         os.replace(staged, dest)  # same filesystem: atomic, needs no space
+        # The card goes with its model; a new version uploaded without one drops the old one.
+        with contextlib.suppress(FileNotFoundError):
+            if card.is_file():
+                os.replace(card, dest_card)
+            else:
+                dest_card.unlink()
         if report is not None:
             self._validated[self._identity(dest)] = report
         return staged.name

@@ -24,6 +24,7 @@ from urllib.parse import urlsplit
 from aiohttp import WSMsgType, web
 from aiohttp.http_exceptions import HttpProcessingError
 
+from rolle import training_jobs
 from rolle.car import Car, Refused, Session, codes, command_value
 from rolle.errors import UserError
 from rolle.jobs import JobBusy, Jobs
@@ -575,6 +576,30 @@ async def job_status(request: web.Request) -> web.Response:
     return web.json_response(job)
 
 
+# -- training (rolle.training_jobs does the work) --
+
+
+async def train_info(request: web.Request) -> web.Response:
+    return web.json_response(await asyncio.to_thread(training_jobs.info, request.app[JOBS]))
+
+
+@_refusals
+async def train_start(request: web.Request) -> web.Response:
+    body = await _json_object(request)
+    try:
+        job = await training_jobs.start(_car(request), request.app[JOBS], body)
+    except Refused as exc:
+        return _fail(501, exc.code, exc.text) if exc.code == codes.NO_TRAINER else _refused(exc)
+    return web.json_response({"job": job}, status=202)
+
+
+async def job_cancel(request: web.Request) -> web.Response:
+    job = request.app[JOBS].cancel(request.match_info["job"])
+    if job is None:
+        return _fail(404, "not_found", "no such job")
+    return web.json_response(job, status=202 if job["state"] == "running" else 200)
+
+
 # -- models --
 
 
@@ -979,6 +1004,9 @@ def make_app(car: Car, token: str) -> web.Application:
     app.router.add_post("/api/runs/{id}/excluded/undo", run_undo_excluded)
     app.router.add_post("/api/runs/{id}/score", run_score)
     app.router.add_get("/api/jobs/{job}", job_status)
+    app.router.add_delete("/api/jobs/{job}", job_cancel)
+    app.router.add_get("/api/train", train_info)
+    app.router.add_post("/api/train", train_start)
     app.router.add_get("/api/models", models_list)
     app.router.add_post("/api/models", models_upload)
     app.router.add_post("/api/models/{name}/activate", models_activate)

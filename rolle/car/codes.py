@@ -28,6 +28,7 @@ STORAGE = "storage"  # disk full, no file handles, a read-only data directory
 BUSY = "busy"  # would slow a car that drives, or touches a run being recorded
 NOT_FOUND = "not_found"
 NOTHING_TO_UNDO = "nothing_to_undo"  # a run's exclusions have no earlier state to go back to
+NO_TRAINER = "no_trainer"  # training asked of a daemon without PyTorch and no trainer set
 
 # -- failsafe notices: the car was stopped --
 STOP_PRESSED = "stop_pressed"
@@ -58,6 +59,7 @@ REFUSALS = (
     BUSY,
     NOT_FOUND,
     NOTHING_TO_UNDO,
+    NO_TRAINER,
 )
 FAILSAFES = (
     STOP_PRESSED,

@@ -16,6 +16,8 @@ from rolle import __version__
 from rolle.cliargs import fraction, positive_float, positive_int
 from rolle.config import as_dict, load
 from rolle.errors import UserError
+from rolle.pipeline.onnxinfo import file_info
+from rolle.train.feed import ProgressFeed
 
 # PyTorch's own index for its CPU-only build: a bare `pip install torch` on Linux takes the
 # CUDA build (several GB), which training a model this small does not need.
@@ -177,13 +179,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="how much a takeover frame (a correction of the model) counts in the loss "
         "against a manual one",
     )
+    p.add_argument(
+        "--no-augment",
+        action="store_true",
+        help="learn from the frames as recorded: no flips, shifts, tilts, shadows or "
+        "brightness changes (default: augmented)",
+    )
+    p.add_argument(
+        "--progress",
+        metavar="FILE",
+        help="append one JSON line per progress step to FILE (epoch, batch, loss, val_loss, "
+        "samples_per_s, eta_s, device): what the daemon's training jobs read (default: none)",
+    )
 
 
 def train_command(args) -> int:
     _require_training_extra()
     import torch
 
+    from rolle.train import card as cards
     from rolle.train import device as devices
+    from rolle.train.augment import NONE, Augment
     from rolle.train.data import TAKEOVER_WEIGHT, load_dataset
     from rolle.train.export import OPSET, export_onnx, model_metadata
     from rolle.train.model import PilotNet, parameter_count
@@ -202,7 +218,9 @@ def train_command(args) -> int:
         val_split=args.val_split,
         seed=args.seed,
         balance=bool(getattr(args, "balance", False)),
+        augment=NONE if getattr(args, "no_augment", False) else Augment(),
     )
+    feed = ProgressFeed(getattr(args, "progress", None), settings, str(device))
 
     t0 = time.monotonic()
     loading = Progress(1)
@@ -210,6 +228,7 @@ def train_command(args) -> int:
     def loaded(done: int, total: int) -> None:
         loading.total = total
         loading.update(done, f"reading frames {done}/{total}")
+        feed.loading(done, total)
 
     include_autonomous = bool(getattr(args, "include_autonomous", False))
     takeover_weight = getattr(args, "takeover_weight", TAKEOVER_WEIGHT)
@@ -241,6 +260,7 @@ def train_command(args) -> int:
         val = f"  val {last['val']:.4f}" if last["val"] is not None else ""
         done = (epoch - 1) * settings.samples_per_epoch + seen
         bar.update(done, f"epoch {epoch}/{settings.epochs}  train {running:.4f}{val}")
+        feed.batch(epoch, seen, running)
 
     def on_epoch(epoch: int, train_mse: float, val_mse: float, seconds: float) -> None:
         last["val"] = val_mse
@@ -249,6 +269,7 @@ def train_command(args) -> int:
             f"epoch {epoch}/{settings.epochs}: train MSE {train_mse:.5f}  val MSE {val_mse:.5f}"
             f"  ({seconds:.1f} s, {rate:.0f} samples/s)"
         )
+        feed.epoch(epoch, train_mse, val_mse, rate)
 
     try:
         result = train(data, settings, on_batch=on_batch, on_epoch=on_epoch, device=device)
@@ -290,6 +311,7 @@ def train_command(args) -> int:
             "takeover_weight": takeover_weight,
             "include_autonomous": include_autonomous,
             "optimizer": "Adam",
+            "augment_on": settings.augment != NONE,
             "augment": settings.augment.as_dict(),
             "split": "contiguous time blocks",
         },
@@ -318,9 +340,12 @@ def train_command(args) -> int:
         "device": str(device),
     }
     paths = write_report(out, report)
+    outputs = [o["name"] for o in (file_info(out).get("outputs") or [])]
+    card = cards.write(cards.card_path(out), cards.from_report(report, out, outputs))
+    feed.done(out, card)
     print(
         f"wrote {out} (best epoch {result.best_epoch}, val MSE "
         f"{report['best_val_mse']:.5f}, {clock(time.monotonic() - t0)} in all)"
     )
-    print(f"report: {paths['json']}, {paths['loss']}, {paths['hist']}")
+    print(f"report: {paths['json']}, {paths['loss']}, {paths['hist']}, card: {card}")
     return 0
