@@ -46,6 +46,7 @@ const gamepad = new GamepadPilot((button) => {
 });
 const runs = new RunsPanel({ list: $("runs"), empty: $("runs-empty"), refresh: $("runs-refresh"), toast });
 const models = new ModelsPanel({ list: $("models"), empty: $("models-empty"), file: $("model-file"), msg: $("model-msg"), toast });
+document.addEventListener("rolle:model-trained", () => models.load()); // the Train panel made one
 const cal = new CalibrationPanel({ send, claim, toast });
 const simMap = new SimMap($("map"), $("sim-info"));
 

@@ -238,6 +238,20 @@ function outputsText(outputs) {
   return outputs.map((o) => `${o.name || "(unnamed)"} ${shape(o)}`.trim()).join(", ");
 }
 
+// What a model learned from and how well, from its card (a trained model's; others have little).
+function cardText(card) {
+  if (!card || card.source !== "trained") return null;
+  const runs = card.runs || [];
+  const frames = card.frames?.total ?? runs.reduce((a, r) => a + (r.frames || 0), 0);
+  const parts = [
+    `learned from ${frames} frames of ${runs.length === 1 ? "run" : `${runs.length} runs`} ${runs.map((r) => r.id).join(", ")}`,
+    typeof card.val_loss === "number" ? `val MSE ${card.val_loss.toFixed(4)}` : null,
+    card.recipe ? `${card.recipe.epochs} epoch${card.recipe.epochs === 1 ? "" : "s"}` : null,
+    card.trained_on ? `on ${card.trained_on.host} (${card.trained_on.device})` : null,
+  ];
+  return parts.filter(Boolean).join(" · ");
+}
+
 function validationText(v) {
   if (!v) return "not validated since the car started (it is, before it drives)";
   if (!v.ok) return "failed validation";
@@ -269,6 +283,7 @@ export class ModelsPanel {
     const meta = el("span", { class: "muted model-meta", text: [fmtBytes(m.bytes), m.builtin ? "shipped" : null, date].filter(Boolean).join(" · ") });
     const outputs = el("span", { class: "muted model-outputs", text: `outputs: ${outputsText(m.outputs)}` });
     const valid = el("span", { class: `muted model-valid${m.validation?.ok ? " ok" : ""}`, text: validationText(m.validation) });
+    const card = cardText(m.card);
     const actions = el("div", { class: "model-actions" });
     if (m.active) {
       actions.append(el("span", { class: "badge badge-active", text: "active" }));
@@ -289,7 +304,7 @@ export class ModelsPanel {
     return el(
       "li",
       { class: `model${m.active ? " is-active" : ""}`, "data-model": m.name },
-      el("div", { class: "model-info" }, name, meta, outputs, valid),
+      el("div", { class: "model-info" }, name, meta, outputs, valid, card && el("span", { class: "muted model-card", text: card })),
       actions,
     );
   }

@@ -1,0 +1,56 @@
+"""The Train panel in real Chromium against the simulator daemon: choose a run, train one
+tiny epoch, watch progress reach 100% and the loss curve drawn, activate the new model in
+one click, and drive autonomously with it."""
+
+from __future__ import annotations
+
+import pytest
+from browser_helpers import BROWSER_TESTS, driving_forward, eventually, expect, opened, screenshot
+
+from rolle.train.synthetic import write_road_run
+
+pytest.importorskip("torch")
+
+pytestmark = BROWSER_TESTS
+
+
+async def _status(d, key):
+    return (await d.status())[key]
+
+
+async def test_a_run_trained_from_the_page_becomes_the_model_that_drives(start_daemon, browser):
+    def runs(d):
+        write_road_run(d.daemon.data_dir, 300, seed=1, run_id="road-page")
+        write_road_run(d.daemon.data_dir, 150, seed=2, run_id="road-other")
+
+    async with opened(start_daemon, browser, before=runs) as (d, _ctx, page, _log):
+        await page.get_by_role("checkbox", name="Train on run road-page").check()
+        await page.fill("#train-epochs", "1")
+        await page.fill("#train-samples", "256")
+        await page.get_by_role("button", name="Start training").click()
+        await expect(page.locator("#train-pct")).to_have_text("100%", timeout=120_000)
+        await expect(page.locator("#train-stats")).to_contain_text("epoch 1/1")
+        await expect(page.locator("#train-stats")).to_contain_text("samples/s")
+        await expect(page.locator("#train-stats")).to_contain_text("on cpu")
+        assert int(await page.get_attribute("#train-curves", "data-points")) >= 1
+        activate = page.locator("#train-result").get_by_role("button", name="Activate trained-")
+        await expect(activate).to_be_visible(timeout=30_000)
+        name = (await activate.inner_text()).removeprefix("Activate ")
+        item = page.locator(f'#models li[data-model="{name}"]')
+        await expect(item).to_contain_text("learned from 300 frames of run road-page")
+        await expect(item).to_contain_text("val MSE")
+        await screenshot(page, "60-train-done")
+        await activate.click()
+        await eventually(lambda: _status(d, "model"), what="a model", timeout=30)
+        await eventually(
+            lambda: _status_equals(d, "model", name), what="the trained model active", timeout=30
+        )
+        await expect(item).to_contain_text("active")
+        await page.get_by_role("button", name="Autonomous").click()
+        await eventually(lambda: _status_equals(d, "mode", "autonomous"), what="autonomous")
+        await eventually(lambda: driving_forward(d), what="the trained model drives")
+        assert (await d.status())["model"] == name
+
+
+async def _status_equals(d, key, value) -> bool:
+    return (await d.status())[key] == value
