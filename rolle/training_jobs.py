@@ -123,7 +123,7 @@ def _outputs(body: dict) -> tuple[str, ...]:
     return tuple(value)
 
 
-KNOWN = frozenset(Recipe.__dataclass_fields__) | {"runs"}
+KNOWN = frozenset(Recipe.__dataclass_fields__) | {"runs", "holdout", "evaluate"}
 
 
 def parse_recipe(body: dict) -> tuple[list[str], Recipe]:
@@ -230,12 +230,14 @@ def _error_line(log_path: Path, returncode: int) -> str:
     return f"training failed: {last.removeprefix('rolle train: error: ')}"
 
 
-def run_training(job, argv: list[str], staged: Path, progress: Path, keep) -> dict:
+def run_training(job, argv: list[str], staged: Path, progress: Path, keep, after=None) -> dict:
     """The job's work: run the child, follow it, keep the model. In the job's thread.
 
     `keep(staged)` validates the staged model and renames it into place (it runs on the
     event loop; see `keeper`), returning its name. Raises Cancelled when cancelled,
-    UserError when the training or the validation fails; the caller removes `staged`."""
+    UserError when the training or the validation fails; the caller removes `staged`.
+    `after(job, name)`, if given, evaluates the kept model: its answer is the result's
+    `evaluation`."""
     from rolle.errors import UserError
     from rolle.jobs import Cancelled
 
@@ -266,7 +268,10 @@ def run_training(job, argv: list[str], staged: Path, progress: Path, keep) -> di
         raise UserError(_error_line(log_path, proc.returncode))
     job.detail["stage"] = "validating"
     name = keep(staged)
-    return {"model": name, "card": card_path(name).name}
+    result = {"model": name, "card": card_path(name).name}
+    if after is not None:
+        result["evaluation"] = after(job, name)
+    return result
 
 
 def keeper(loop: asyncio.AbstractEventLoop, car):
@@ -306,6 +311,11 @@ async def start(car, jobs, body: dict) -> str:
         )
     run_ids, recipe = parse_recipe(body)
     run_dirs = [car.runs.path(r) for r in run_ids]  # not_found for an unknown run
+    holdout = body.get("holdout")
+    if holdout is not None and (not isinstance(holdout, str) or holdout in run_ids):
+        raise _bad("'holdout' must name one run id that is not among 'runs'")
+    holdout_dir = None if holdout is None else car.runs.path(holdout)
+    evaluate = _flag(body, "evaluate", True)
     recording = [r for r in run_ids if car.runs.busy(r)]
     if recording:
         raise Refused(codes.BUSY, f"run {recording[0]} is being recorded; stop recording first")
@@ -316,18 +326,36 @@ async def start(car, jobs, body: dict) -> str:
     if jobs.running() is not None:
         raise Refused(codes.BUSY, "a job is running; wait for it to finish or cancel it")
     try:
-        taken = {m["name"] for m in await asyncio.to_thread(car.models.list)}
+        listed = await asyncio.to_thread(car.models.list)
+        taken = {m["name"] for m in listed}
         staged = car.models.staging(model_name(taken))
     except OSError as exc:
         raise Refused(codes.STORAGE, f"cannot stage the model: {exc.strerror or exc}") from None
     progress = staged.parent / "progress.jsonl"
     argv = train_argv(run_dirs, staged, progress, recipe)
     keep = keeper(asyncio.get_running_loop(), car)
+    active = next((m for m in listed if m["active"]), None)
+
+    def after(job, name: str) -> dict:
+        from rolle import training_eval
+
+        subjects = [("model", car.models.path(name), "trained")]
+        if active is not None:
+            try:
+                path = car.models.path(active["name"])
+                subjects.append(("active", path, (active.get("card") or {}).get("source")))
+            except KeyError:  # deleted meanwhile
+                pass
+        found = training_eval.evaluate(job, subjects, holdout_dir, car.models.scorer)
+        training_eval.add_to_card(car.models.path(name), found)
+        return found
 
     def work(job) -> dict:
         job.detail.update(runs=run_ids, recipe=recipe.as_dict(), stage="starting")
+        if holdout is not None:
+            job.detail["holdout"] = holdout
         try:
-            return run_training(job, argv, staged, progress, keep)
+            return run_training(job, argv, staged, progress, keep, after if evaluate else None)
         finally:
             car.models.discard(staged)
 

@@ -27,19 +27,30 @@ async def test_a_run_trained_from_the_page_becomes_the_model_that_drives(start_d
         await page.get_by_role("checkbox", name="Train on run road-page").check()
         await page.fill("#train-epochs", "1")
         await page.fill("#train-samples", "256")
+        await page.select_option("#train-holdout", "road-other")
         await page.get_by_role("button", name="Start training").click()
         await expect(page.locator("#train-pct")).to_have_text("100%", timeout=120_000)
+        await screenshot(page, "60-train-progress")
         await expect(page.locator("#train-stats")).to_contain_text("epoch 1/1")
         await expect(page.locator("#train-stats")).to_contain_text("samples/s")
         await expect(page.locator("#train-stats")).to_contain_text("on cpu")
         assert int(await page.get_attribute("#train-curves", "data-points")) >= 1
         activate = page.locator("#train-result").get_by_role("button", name="Activate trained-")
-        await expect(activate).to_be_visible(timeout=30_000)
+        await expect(activate).to_be_visible(timeout=180_000)  # validation, then evaluation
         name = (await activate.inner_text()).removeprefix("Activate ")
+        evaluation = page.locator("#train-result .train-eval")
+        await expect(evaluation.locator(".train-eval-model")).to_contain_text("sim: paper")
+        await expect(evaluation.locator(".train-eval-model")).to_contain_text(
+            "held-out road-other MSE"
+        )
+        await expect(evaluation.locator(".train-eval-active")).to_contain_text(
+            "active pilotnet.onnx"
+        )
         item = page.locator(f'#models li[data-model="{name}"]')
         await expect(item).to_contain_text("learned from 300 frames of run road-page")
         await expect(item).to_contain_text("val MSE")
-        await screenshot(page, "60-train-done")
+        await expect(item).to_contain_text("vs pilotnet.onnx: sim: paper")
+        await screenshot(page, "61-train-done")
         await activate.click()
         await eventually(lambda: _status(d, "model"), what="a model", timeout=30)
         await eventually(

@@ -16,7 +16,7 @@ from rolle.train.synthetic import write_road_run
 
 pytest.importorskip("torch")
 
-TINY = {"epochs": 1, "samples_per_epoch": 128, "batch": 32}
+TINY = {"epochs": 1, "samples_per_epoch": 128, "batch": 32, "evaluate": False}
 
 
 def _run(d, run_id: str, frames: int = 150, seed: int = 3) -> str:
@@ -58,7 +58,10 @@ def _staging(d) -> list:
 
 async def test_a_one_epoch_training_ends_with_a_validated_model_and_its_card(daemon):
     run_id = _run(daemon, "road-a")
-    status, body = await _post(daemon, {"runs": [run_id], **TINY})
+    held = _run(daemon, "road-held", frames=60, seed=5)
+    status, body = await _post(
+        daemon, {"runs": [run_id], **TINY, "evaluate": True, "holdout": held}
+    )
     assert status == 202, body
     done = await _finished(daemon, body["job"])
     assert done["state"] == "done", done
@@ -79,6 +82,16 @@ async def test_a_one_epoch_training_ends_with_a_validated_model_and_its_card(dae
     assert card["val_loss"] == pytest.approx(done["val_loss"])
     assert card["outputs"] == ["steering"] and card["bytes"] == model["bytes"]
     assert card["trained_on"]["device"] == "cpu" and card["trained_on"]["host"]
+    evaluation = done["result"]["evaluation"]
+    assert evaluation["model"]["name"] == name and evaluation["active"]["name"] == "pilotnet.onnx"
+    for row in evaluation.values():
+        assert [t["track"] for t in row["sim"]["tracks"]] == ["paper", "sbend"]
+        assert all(
+            0 <= t["autonomy"] <= 100 and t["mean_abs_cte_m"] >= 0 for t in row["sim"]["tracks"]
+        )
+        assert row["holdout"]["run"] == held and row["holdout"]["frames"] == 60
+        assert row["holdout"]["mse"] >= 0
+    assert card["evaluation"] == evaluation
     assert _staging(daemon) == []
     models_dir = daemon.daemon.data_dir / "models"
     assert sorted(p.name for p in models_dir.iterdir()) == sorted(
@@ -125,6 +138,8 @@ async def test_cancel_stops_the_low_priority_child_and_leaves_nothing(daemon):
         ({"runs": ["road-c"], "augment": "yes"}, 400, codes.BAD_MESSAGE),
         ({"runs": ["road-c"], "epoch": 1}, 400, codes.BAD_MESSAGE),
         ({"runs": ["road-c", "road-c"]}, 400, codes.BAD_MESSAGE),
+        ({"runs": ["road-c"], "holdout": "road-c"}, 400, codes.BAD_MESSAGE),
+        ({"runs": ["road-c"], "holdout": "no-such-run"}, 404, codes.NOT_FOUND),
         ([1, 2], 400, codes.BAD_MESSAGE),
         (b"not json", 400, codes.BAD_MESSAGE),
     ],

@@ -238,6 +238,16 @@ function outputsText(outputs) {
   return outputs.map((o) => `${o.name || "(unnamed)"} ${shape(o)}`.trim()).join(", ");
 }
 
+// A model's evaluation row: "sim: paper 100% 0.02 m, sbend 98% 0.05 m · held-out MSE 0.0123".
+export function evaluationText(row) {
+  if (!row) return "";
+  const sim = row.sim?.tracks
+    ? `sim: ${row.sim.tracks.map((t) => (t.error ? `${t.track} failed` : `${t.track} ${Math.round(t.autonomy)}% ${t.mean_abs_cte_m.toFixed(2)} m`)).join(", ")}`
+    : row.sim?.error || null;
+  const held = row.holdout ? (row.holdout.error ? row.holdout.error : `held-out ${row.holdout.run} MSE ${typeof row.holdout.mse === "number" ? row.holdout.mse.toFixed(4) : "–"}`) : null;
+  return [sim, held].filter(Boolean).join(" · ");
+}
+
 // What a model learned from and how well, from its card (a trained model's; others have little).
 function cardText(card) {
   if (!card || card.source !== "trained") return null;
@@ -249,6 +259,9 @@ function cardText(card) {
     card.recipe ? `${card.recipe.epochs} epoch${card.recipe.epochs === 1 ? "" : "s"}` : null,
     card.trained_on ? `on ${card.trained_on.host} (${card.trained_on.device})` : null,
   ];
+  const ev = card.evaluation;
+  if (ev?.model) parts.push(evaluationText(ev.model));
+  if (ev?.active) parts.push(`vs ${ev.active.name}: ${evaluationText(ev.active)}`);
   return parts.filter(Boolean).join(" · ");
 }
 

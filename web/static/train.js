@@ -2,7 +2,7 @@
 // watch it (progress, loss curves, samples/s, ETA, device), cancel it, activate the model.
 // Everything drawn comes from the car's answers (GET /api/train, /api/jobs/{job}).
 
-import { api, el } from "./panels.js";
+import { api, el, evaluationText } from "./panels.js";
 
 const $ = (id) => document.getElementById(id);
 const POLL_MS = 500;
@@ -113,6 +113,10 @@ class TrainPanel {
       }),
     );
     $("train-runs-empty").hidden = runs.length > 0;
+    const held = $("train-holdout");
+    const was = held.value;
+    held.replaceChildren(el("option", { value: "", text: "none" }), ...runs.map((r) => el("option", { value: r.id, text: r.id })));
+    held.value = runs.some((r) => r.id === was) ? was : "";
   }
 
   recipe() {
@@ -125,6 +129,8 @@ class TrainPanel {
       augment: $("train-augment").checked,
     };
     if ($("train-throttle").checked) body.outputs = ["steering", "throttle"];
+    const held = $("train-holdout").value;
+    if (held && !runs.includes(held)) body.holdout = held;
     return body;
   }
 
@@ -183,6 +189,7 @@ class TrainPanel {
       j.samples_per_s ? `${Math.round(j.samples_per_s)} samples/s` : null,
       j.state === "running" ? `ETA ${clock(j.eta_s)}` : null,
       j.device ? `on ${j.device}` : null,
+      j.state === "running" && /^(validating|evaluating)/.test(j.stage || "") ? j.stage : null,
     ];
     this.stats.textContent = parts.filter(Boolean).join(" · ");
     drawCurves(this.curves, j.history || [], j.epochs || 1);
@@ -206,7 +213,11 @@ class TrainPanel {
         }
         document.dispatchEvent(new CustomEvent("rolle:model-trained", { detail: { name } }));
       });
-      this.result.replaceChildren(activate);
+      const ev = j.result.evaluation || {};
+      const rows = Object.entries(ev).map(([role, row]) =>
+        el("li", { class: `train-eval-${role}` }, el("strong", { text: `${role === "model" ? "new" : "active"} ${row.name}: ` }), evaluationText(row)),
+      );
+      this.result.replaceChildren(el("ul", { class: "list train-eval" }, ...rows), activate);
       document.dispatchEvent(new CustomEvent("rolle:model-trained", { detail: { name } }));
     } else if (j.state === "cancelled") {
       this.say("Training cancelled: nothing was kept.", "ok");
