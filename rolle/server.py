@@ -24,6 +24,7 @@ from urllib.parse import urlsplit
 from aiohttp import WSMsgType, web
 from aiohttp.http_exceptions import HttpProcessingError
 
+from rolle import training_jobs
 from rolle.car import Car, Refused, Session, codes, command_value
 from rolle.errors import UserError
 from rolle.jobs import JobBusy, Jobs
@@ -114,6 +115,7 @@ HTTP_STATUS = {  # a refusal's status by code; any other code is 400
     codes.UNAUTHORIZED: 401,
     codes.FORBIDDEN_ORIGIN: 403,
     codes.TOO_LARGE: 413,
+    codes.NO_TRAINER: 501,
 }
 
 
@@ -548,6 +550,26 @@ async def job_status(request: web.Request) -> web.Response:
     return web.json_response(job)
 
 
+# -- training (rolle.training_jobs does the work) --
+
+
+async def train_info(request: web.Request) -> web.Response:
+    return web.json_response(await asyncio.to_thread(training_jobs.info, request.app[JOBS]))
+
+
+async def train_start(request: web.Request) -> web.Response:
+    body = await _json_object(request)
+    job = await training_jobs.start(_car(request), request.app[JOBS], body)
+    return web.json_response({"job": job}, status=202)
+
+
+async def job_cancel(request: web.Request) -> web.Response:
+    job = request.app[JOBS].cancel(request.match_info["job"])
+    if job is None:
+        raise Refused(codes.NOT_FOUND, "no such job")
+    return web.json_response(job, status=202 if job["state"] == "running" else 200)
+
+
 # -- models --
 
 
@@ -947,6 +969,9 @@ def make_app(car: Car, token: str) -> web.Application:
     app.router.add_post("/api/runs/{id}/excluded/undo", run_undo_excluded)
     app.router.add_post("/api/runs/{id}/score", run_score)
     app.router.add_get("/api/jobs/{job}", job_status)
+    app.router.add_delete("/api/jobs/{job}", job_cancel)
+    app.router.add_get("/api/train", train_info)
+    app.router.add_post("/api/train", train_start)
     app.router.add_get("/api/models", models_list)
     app.router.add_post("/api/models", models_upload)
     app.router.add_post("/api/models/{name}/activate", models_activate)

@@ -32,6 +32,7 @@ NOTHING_TO_UNDO = "nothing_to_undo"  # a run's exclusions have no earlier state 
 UNAUTHORIZED = "unauthorized"  # 401: no or a wrong token
 FORBIDDEN_ORIGIN = "forbidden_origin"  # 403: a request from another site
 TOO_LARGE = "too_large"  # 413: a body over its route's limit
+NO_TRAINER = "no_trainer"  # training asked of a daemon without PyTorch and no trainer set
 
 # -- failsafe notices: the car was stopped --
 STOP_PRESSED = "stop_pressed"
@@ -65,6 +66,7 @@ REFUSALS = (
     UNAUTHORIZED,
     FORBIDDEN_ORIGIN,
     TOO_LARGE,
+    NO_TRAINER,
 )
 FAILSAFES = (
     STOP_PRESSED,
