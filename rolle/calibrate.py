@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import select
 import signal
@@ -30,7 +31,7 @@ from pathlib import Path
 from typing import TextIO
 
 from rolle import config as config_mod
-from rolle import configfile, hardware
+from rolle import configfile, configsearch, hardware
 from rolle.config import Config, ThrottleConfig
 from rolle.errors import UserError
 from rolle.hw.actuators import Outputs
@@ -199,7 +200,9 @@ class Stage:
     limit_note: str = ""  # why the limits are where they are, said when a step hits one
 
 
-class Session:
+class Dialog:
+    """The questions of `rolle calibrate`, one stage at a time, and the pulses they find."""
+
     def __init__(self, cfg: Config, rig: Rig, console: Console, hold_s: float = HOLD_S) -> None:
         self.cfg, self.rig, self.console, self.hold_s = cfg, rig, console, hold_s
 
@@ -255,7 +258,8 @@ class Session:
                 except ValueError:
                     self.console.say(f"  {answer!r}? type + - ++ -- a pulse in us, ok, or q")
                     continue
-                if new != new:  # NaN
+                if not math.isfinite(new):  # "nan", "inf": no pulse width
+                    self.console.say(f"  {answer!r} is not a pulse width: type a number of us")
                     continue
             if not stage.lo <= new <= stage.hi:
                 new = min(stage.hi, max(stage.lo, new))
@@ -447,7 +451,7 @@ def _summary(console: Console, cfg: Config, updates: dict[str, dict]) -> None:
 
 
 def run_calibrate(
-    config_path: str | os.PathLike,
+    config_path: str | os.PathLike | None,
     *,
     console: Console | None = None,
     open_bus=default_open_bus,
@@ -455,6 +459,16 @@ def run_calibrate(
     port_in_use=None,
 ) -> int:
     console = console or Console()
+    if config_path is None and Path(configsearch.NAME).is_file():
+        config_path = configsearch.NAME  # ./rolle.toml, the default of old
+    elif config_path is None:  # else the file `rolle serve` reads (rolle.configsearch)
+        found = configsearch.find(None)
+        if found.path is None:
+            raise UserError(
+                "no config file to calibrate: start from the example (deploy/rolle-pi.toml in "
+                f"RollE's source), save it as {found.save_to} or pass it with --config"
+            )
+        config_path = found.path
     path = Path(config_path)
     if not path.is_file():
         raise UserError(
@@ -477,7 +491,7 @@ def run_calibrate(
         )
     hw = hardware.build(cfg, bus=open_bus(cfg), camera=_NoCamera())
     rig = Rig(hw.pwm, cfg, console)
-    session = Session(cfg, rig, console, hold_s)
+    session = Dialog(cfg, rig, console, hold_s)
     updates: dict[str, dict] = {}
     try:
         with _hangup_is_interrupt():
@@ -533,9 +547,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
         metavar="FILE",
-        default="rolle.toml",
         help='the car\'s config (hw.backend = "pi"); the pulse widths found are written '
-        "into it, the old file kept as FILE.bak",
+        "into it, the old file kept as FILE.bak (default: ./rolle.toml, else the file "
+        "rolle serve reads: $ROLLE_CONFIG, then ~/.config/rolle/rolle.toml)",
     )
 
 

@@ -169,7 +169,7 @@ class AutopilotConfig:
     shipped_model: bool = True
     # Autonomous throttle: the constant for a steering-only model, as in the paper; the cap
     # of a model that predicts throttle (rolle.car.throttle), whose throttle rises at most
-    # this much per second (falling is never limited).
+    # `throttle_rise_per_s` per second (falling is never limited).
     throttle: float = 0.3
     throttle_rise_per_s: float = 2.0
     threads: int = 1

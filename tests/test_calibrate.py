@@ -271,6 +271,15 @@ def test_throttle_limits_stay_gentle(car):
     assert (t.forward_us, t.reverse_us) == (1910.0, 1110.0)  # neutral 1510 +- 400
 
 
+@pytest.mark.parametrize("answer", ["nan", "inf", "-inf"])
+def test_a_pulse_that_is_not_a_number_is_told_and_changes_nothing(car, answer):
+    path, bus = car
+    code, console = calibrate(path, bus, [answer, *SESSION])
+    assert code == 0, console.text
+    assert f"{answer!r} is not a pulse width" in console.text
+    assert config.load(path).steering.center_us == 1520.0  # the session as if it was never typed
+
+
 def test_left_and_right_on_the_same_side_are_asked_again(car):
     path, bus = car
     answers = ["ok", "1300", "ok", "1400", "ok", "1200", "ok", "1800", "ok"] + SESSION[8:]
@@ -314,6 +323,39 @@ def test_calibrating_while_the_service_drives_the_chip_is_refused(tmp_path):
 def test_missing_config_file_names_the_example(tmp_path):
     with pytest.raises(UserError, match="rolle-pi.toml"):
         run_calibrate(tmp_path / "nope.toml", console=ScriptConsole([]))
+
+
+def test_without_config_the_file_rolle_serve_reads_is_calibrated(car, tmp_path, monkeypatch):
+    path, bus = car
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # no ./rolle.toml here
+    monkeypatch.setenv("ROLLE_CONFIG", str(path))
+    code, console = calibrate(None, bus, SESSION)
+    assert code == 0, console.text
+    assert config.load(path).throttle.neutral_us == 1510.0
+
+
+def test_without_config_a_rolle_toml_in_the_current_folder_still_comes_first(
+    car, tmp_path, monkeypatch
+):
+    path, bus = car
+    other = tmp_path / "other.toml"
+    other.write_text(CONFIG)
+    monkeypatch.chdir(path.parent)
+    monkeypatch.setenv("ROLLE_CONFIG", str(other))
+    code, console = calibrate(None, bus, SESSION)
+    assert code == 0, console.text
+    assert config.load(path).throttle.neutral_us == 1510.0
+    assert other.read_text() == CONFIG
+
+
+def test_without_any_config_file_calibrate_names_where_to_put_one(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("ROLLE_CONFIG", raising=False)
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
+    with pytest.raises(UserError, match=r"rolle-pi\.toml.*xdg/rolle/rolle\.toml"):
+        run_calibrate(None, console=ScriptConsole([]))
 
 
 # -- the config writer --

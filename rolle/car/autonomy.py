@@ -10,6 +10,7 @@ A session runs from the moment autonomous mode starts until it ends. Each takeov
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 SECONDS_PER_INTERVENTION = 6.0
@@ -29,7 +30,11 @@ def _iso(t: float) -> str:
 
 
 @dataclass
-class Session:
+class Stretch:
+    """One stretch of autonomous driving, from the mode's start to its end: the autonomy
+    "session" of the notices, telemetry and run.json (named apart from the car's link
+    `Session`)."""
+
     started: float  # Unix time
     started_mono: float
     interventions: int = 0
@@ -54,13 +59,13 @@ class Session:
 
 @dataclass
 class AutonomyCounter:
-    clock: object = time.monotonic
-    wall: object = time.time
-    current: Session | None = None
-    last: Session | None = None
+    clock: Callable[[], float] = time.monotonic
+    wall: Callable[[], float] = time.time
+    current: Stretch | None = None
+    last: Stretch | None = None
 
     def start(self) -> None:
-        self.current = Session(self.wall(), self.clock())
+        self.current = Stretch(self.wall(), self.clock())
 
     def end(self) -> dict | None:
         """Ends the session; returns its summary (None if none was running)."""
@@ -113,7 +118,7 @@ class AutonomyCounter:
 class LapTimer:
     """Laps marked by hand (a page key or the Pilot's long press) on the real car."""
 
-    clock: object = time.monotonic
+    clock: Callable[[], float] = time.monotonic
     marks: list[float] = field(default_factory=list)
 
     def mark(self) -> float | None:

@@ -55,7 +55,7 @@ class Session:
 
     def close(self, code: str = codes.PILOT_DISCONNECTED, text: str = "pilot disconnected") -> None:
         self.release(code, text)
-        self._car._sessions.pop(self.id, None)
+        self._car.disconnect(self.id)
 
     @property
     def control(self) -> str:

@@ -368,8 +368,9 @@ def failure(exc: BaseException) -> dict:
         return {"memory": True, "error": "out of memory"}
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
     out = {"memory": any(w in text.lower() for w in _MEMORY_WORDS), "error": text[:300]}
-    if isinstance(getattr(exc, "code", None), str):
-        out["code"] = exc.code
+    code = getattr(exc, "code", None)
+    if isinstance(code, str):
+        out["code"] = code
     return out
 
 

@@ -91,12 +91,14 @@ class Run:
     def has_image(self, sample: Sample) -> bool:
         if self._zip is not None:
             return self._prefix + sample.image in self._names
-        return (self._root / sample.image).is_file()
+        return self._root is not None and (self._root / sample.image).is_file()
 
     def image_bytes(self, sample: Sample) -> bytes:
         try:
             if self._zip is not None:
                 return self._zip.read(self._prefix + sample.image)
+            if self._root is None:
+                raise FileNotFoundError(sample.image)
             return (self._root / sample.image).read_bytes()
         except (KeyError, FileNotFoundError):
             raise RunError(
@@ -219,10 +221,10 @@ def parse_columns(
     seven_columns = parts[0].predicted_throttle is None
     return Columns(
         **joined,
-        predicted=None if six_columns else list(chain(p.predicted for p in parts)),
+        predicted=None if six_columns else list(chain(p.predicted or [] for p in parts)),
         predicted_throttle=None
         if seven_columns
-        else list(chain(p.predicted_throttle for p in parts)),
+        else list(chain(p.predicted_throttle or [] for p in parts)),
     )
 
 

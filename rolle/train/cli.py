@@ -16,6 +16,7 @@ from rolle import __version__
 from rolle.cliargs import fraction, positive_float, positive_int
 from rolle.config import as_dict, load
 from rolle.errors import UserError
+from rolle.train.feed import ProgressFeed
 
 # PyTorch's own index for its CPU-only build: a bare `pip install torch` on Linux takes the
 # CUDA build (several GB), which training a model this small does not need.
@@ -59,7 +60,7 @@ def install_hint() -> str:
     )
 
 
-def _require_training_extra() -> None:
+def require_training_extra() -> None:
     missing = []
     for name in ("torch", "onnx"):
         try:
@@ -70,7 +71,7 @@ def _require_training_extra() -> None:
         raise UserError(f"rolle train needs {' and '.join(missing)}: {install_hint()}")
 
 
-def _out_path(text: str) -> Path:
+def out_path(text: str) -> Path:
     out = Path(text)
     if out.suffix != ".onnx":
         raise UserError(f"--out {text}: the model file must end in .onnx")
@@ -201,13 +202,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="a person's recorded throttle is averaged over this many seconds before it is "
         "learned (default 0.5; 0: as recorded; the simulator expert's is never smoothed)",
     )
+    p.add_argument(
+        "--no-augment",
+        action="store_true",
+        help="learn from the frames as recorded: no flips, shifts, tilts, shadows or "
+        "brightness changes (default: augmented)",
+    )
+    p.add_argument(
+        "--progress",
+        metavar="FILE",
+        help="append one JSON line per progress step to FILE (epoch, batch, loss, val_loss, "
+        "samples_per_s, eta_s, device): what the daemon's training jobs read (default: none)",
+    )
 
 
 def train_command(args) -> int:
-    _require_training_extra()
+    require_training_extra()
     import torch
 
+    from rolle.train import card as cards
     from rolle.train import device as devices
+    from rolle.train.augment import NONE, Augment
     from rolle.train.data import TAKEOVER_WEIGHT, THROTTLE_SMOOTH_S, load_dataset
     from rolle.train.export import OPSET, export_onnx, model_metadata
     from rolle.train.model import PilotNet, parameter_count
@@ -216,7 +231,7 @@ def train_command(args) -> int:
     from rolle.train.trainer import Settings, train
 
     cfg = load(getattr(args, "config", None))
-    out = _out_path(args.out)
+    out = out_path(args.out)
     device = devices.pick(getattr(args, "device", "auto"))
     settings = Settings(
         epochs=args.epochs,
@@ -228,10 +243,12 @@ def train_command(args) -> int:
         balance=bool(getattr(args, "balance", False)),
         outputs=2 if getattr(args, "outputs", "steering") == "steering,throttle" else 1,
         throttle_weight=getattr(args, "throttle_weight", 0.5),
+        augment=NONE if getattr(args, "no_augment", False) else Augment(),
     )
     smooth_s = getattr(args, "throttle_smooth_s", None)
     if smooth_s is not None and not 0.0 <= smooth_s <= 10.0:
         raise UserError(f"--throttle-smooth-s must lie between 0 and 10, got {smooth_s:g}")
+    feed = ProgressFeed(getattr(args, "progress", None), settings, str(device))
 
     t0 = time.monotonic()
     loading = Progress(1)
@@ -239,6 +256,7 @@ def train_command(args) -> int:
     def loaded(done: int, total: int) -> None:
         loading.total = total
         loading.update(done, f"reading frames {done}/{total}")
+        feed.loading(done, total)
 
     include_autonomous = bool(getattr(args, "include_autonomous", False))
     takeover_weight = getattr(args, "takeover_weight", TAKEOVER_WEIGHT)
@@ -271,6 +289,7 @@ def train_command(args) -> int:
         val = f"  val {last['val']:.4f}" if last["val"] is not None else ""
         done = (epoch - 1) * settings.samples_per_epoch + seen
         bar.update(done, f"epoch {epoch}/{settings.epochs}  train {running:.4f}{val}")
+        feed.batch(epoch, seen, running)
 
     def on_epoch(epoch: int, train_mse: float, val_mse: float, seconds: float) -> None:
         last["val"] = val_mse
@@ -279,6 +298,7 @@ def train_command(args) -> int:
             f"epoch {epoch}/{settings.epochs}: train MSE {train_mse:.5f}  val MSE {val_mse:.5f}"
             f"  ({seconds:.1f} s, {rate:.0f} samples/s)"
         )
+        feed.epoch(epoch, train_mse, val_mse, rate)
 
     try:
         result = train(data, settings, on_batch=on_batch, on_epoch=on_epoch, device=device)
@@ -324,6 +344,7 @@ def train_command(args) -> int:
             "throttle_smooth_s": THROTTLE_SMOOTH_S if smooth_s is None else smooth_s,
             "include_autonomous": include_autonomous,
             "optimizer": "Adam",
+            "augment_on": settings.augment != NONE,
             "augment": settings.augment.as_dict(),
             "split": "contiguous time blocks",
         },
@@ -352,9 +373,13 @@ def train_command(args) -> int:
         "device": str(device),
     }
     paths = write_report(out, report)
+    # What the model predicts, its output's columns (as its `rolle.outputs` metadata says).
+    outputs = ["steering", "throttle"] if settings.outputs == 2 else ["steering"]
+    card = cards.write(cards.card_path(out), cards.from_report(report, out, outputs))
+    feed.done(out, card)
     print(
         f"wrote {out} (best epoch {result.best_epoch}, val MSE "
         f"{report['best_val_mse']:.5f}, {clock(time.monotonic() - t0)} in all)"
     )
-    print(f"report: {paths['json']}, {paths['loss']}, {paths['hist']}")
+    print(f"report: {paths['json']}, {paths['loss']}, {paths['hist']}, card: {card}")
     return 0
