@@ -15,6 +15,7 @@ import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from rolle.errors import UserError
 
@@ -425,6 +426,43 @@ class MqttConfig:
 
 
 @dataclass(frozen=True)
+class TrainerConfig:
+    # Another RollE daemon that trains for this one (a laptop for a Pi): its address and
+    # its access token. Empty url: this daemon trains itself, if its Python has PyTorch.
+    url: str = ""  # "http://laptop.local:8080"
+    token: str = ""  # the trainer's server.token
+
+    def validate(self) -> None:
+        if not self.url:
+            if self.token:
+                raise ConfigError("trainer.token is set without trainer.url")
+            return
+        parts = urlsplit(self.url)
+        try:
+            port = parts.port
+        except ValueError:
+            port = -1
+        if (
+            parts.scheme not in ("http", "https")
+            or not parts.hostname
+            or port == -1
+            or parts.username is not None
+            or parts.query
+            or parts.fragment
+            or parts.path not in ("", "/")
+        ):
+            raise ConfigError(
+                f"trainer.url {self.url!r} must look like http://host:port "
+                "(or https://; no path, no credentials)"
+            )
+        if len(self.token) < 8:
+            raise ConfigError("trainer.url needs trainer.token: the trainer's server.token")
+
+    def base(self) -> str:
+        return self.url.rstrip("/")
+
+
+@dataclass(frozen=True)
 class Config:
     hw: HwConfig = field(default_factory=HwConfig)
     steering: SteeringConfig = field(default_factory=SteeringConfig)
@@ -438,6 +476,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     pilot: PilotConfig = field(default_factory=PilotConfig)
     mqtt: MqttConfig = field(default_factory=MqttConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
 
     def validate(self) -> Config:
         for f in dataclasses.fields(self):

@@ -162,6 +162,8 @@ class Jobs:
                 job.error, job.state = "stopped: the daemon is shutting down", "error"
         except UserError as exc:  # a model that does not load, a run that cannot be read
             job.error, job.state = str(exc), "error"
+            if getattr(exc, "code", None):  # a Refused: programs act on its code
+                job.detail["code"] = exc.code
         except Exception as exc:  # a bug: say so on the page and in the log, keep the car
             log.exception("%s job %s failed", job.kind, job.id)
             job.error, job.state = f"internal error: {type(exc).__name__}: {exc}", "error"

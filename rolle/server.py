@@ -24,7 +24,7 @@ from urllib.parse import urlsplit
 from aiohttp import WSMsgType, web
 from aiohttp.http_exceptions import HttpProcessingError
 
-from rolle import training_jobs
+from rolle import remote_training, training_jobs
 from rolle.car import Car, Refused, Session, codes, command_value
 from rolle.errors import UserError
 from rolle.jobs import JobBusy, Jobs
@@ -51,6 +51,7 @@ MAX_JSON_DEPTH = 32  # a control message is at most three levels deep (calibrate
 UPLOAD_IDLE_S = 10.0  # an upload whose body stops arriving for this long is abandoned
 MAX_REVIEW_BODY = 1024 * 1024  # a list of frame ranges; far below a model upload
 MAX_UPLOAD_BODY = MAX_MODEL_BYTES + 1024 * 1024  # the model and its multipart framing
+MAX_RUN_BODY = 16 * 1024**3  # a run sent to this daemon as its trainer (a zip of JPEGs)
 # After refusing a body, this much more of it (at most) is read and dropped before the
 # connection is closed, so that the answer reaches the client ahead of the close.
 LINGER_BYTES = 1024 * 1024
@@ -116,6 +117,9 @@ HTTP_STATUS = {  # a refusal's status by code; any other code is 400
     codes.FORBIDDEN_ORIGIN: 403,
     codes.TOO_LARGE: 413,
     codes.NO_TRAINER: 501,
+    codes.BAD_RUN: 422,
+    codes.TRAINER_LOST: 502,
+    codes.TRAINER_FAILED: 502,
 }
 
 
@@ -214,6 +218,7 @@ BODY_LIMITS = {  # (method, route): the largest body it takes; any other: MAX_CO
     ("PUT", "/api/runs/{id}/excluded"): MAX_REVIEW_BODY,
     ("POST", "/api/runs/{id}/score"): MAX_REVIEW_BODY,
     ("POST", "/api/models"): MAX_UPLOAD_BODY,
+    ("PUT", "/api/runs/{id}"): MAX_RUN_BODY,
 }
 
 
@@ -365,6 +370,55 @@ async def run_zip(request: web.Request) -> web.StreamResponse:
         chunks.close()
     await resp.write_eof()
     return resp
+
+
+# -- runs another daemon sends (this daemon as its trainer; rolle.pipeline.runimport) --
+
+
+async def run_digest(request: web.Request) -> web.Response:
+    run_id = request.match_info["id"]
+    try:
+        digest = await _car(request).run_digest(run_id)
+    except OSError as exc:
+        raise Refused(codes.NOT_FOUND, f"run {run_id} cannot be read: {exc}") from None
+    return web.json_response({"run": run_id, "digest": digest})
+
+
+async def run_receive(request: web.Request) -> web.Response:
+    """PUT /api/runs/{id}?digest=HEX, the run's zip as the body: kept once (constant memory)."""
+    car = _car(request)
+    run_id = request.match_info["id"]
+    digest = request.query.get("digest") or None
+    car.check_run_idle(run_id)
+    staged = None
+    try:
+        staged = car.incoming_run()
+        size = 0
+        with open(staged, "wb") as f:
+            while True:
+                async with asyncio.timeout(UPLOAD_IDLE_S):
+                    chunk = await request.content.read(256 * 1024)
+                if not chunk:
+                    break
+                size += len(chunk)
+                if size > MAX_RUN_BODY:
+                    raise _too_large(MAX_RUN_BODY)
+                await asyncio.to_thread(f.write, chunk)
+        stored = await car.receive_run(run_id, staged, digest)
+    except TimeoutError:
+        raise HttpRefused(
+            codes.BAD_MESSAGE, f"the run stopped arriving for {UPLOAD_IDLE_S:g} s", 408
+        ) from None
+    except HttpProcessingError as exc:
+        raise Refused(codes.BAD_MESSAGE, f"unreadable body: {exc.message}") from None
+    except OSError as exc:  # disk full, a read-only data dir: nothing kept
+        raise Refused(
+            codes.STORAGE, f"could not store run {run_id}: {exc.strerror or exc}"
+        ) from None
+    finally:
+        if staged is not None:
+            staged.unlink(missing_ok=True)
+    return web.json_response({"run": run_id, "stored": stored}, status=201 if stored else 200)
 
 
 async def run_delete(request: web.Request) -> web.Response:
@@ -554,12 +608,18 @@ async def job_status(request: web.Request) -> web.Response:
 
 
 async def train_info(request: web.Request) -> web.Response:
-    return web.json_response(await asyncio.to_thread(training_jobs.info, request.app[JOBS]))
+    url = _car(request).cfg.trainer.base()
+    return web.json_response(await asyncio.to_thread(training_jobs.info, request.app[JOBS], url))
 
 
 async def train_start(request: web.Request) -> web.Response:
     body = await _json_object(request)
-    job = await training_jobs.start(_car(request), request.app[JOBS], body)
+    car = _car(request)
+    trainer = car.cfg.trainer
+    if trainer.url:  # another daemon trains for this one
+        job = await remote_training.start(car, request.app[JOBS], body, trainer)
+    else:
+        job = await training_jobs.start(car, request.app[JOBS], body)
     return web.json_response({"job": job}, status=202)
 
 
@@ -624,6 +684,18 @@ async def models_upload(request: web.Request) -> web.Response:
     active = name == car.active_model  # a new version of the active model is loaded at once
     return web.json_response(
         {"name": name, "active": active, "models": await _models(car)}, status=201
+    )
+
+
+async def models_file(request: web.Request) -> web.StreamResponse:
+    """A model's ONNX file (a car fetches what its trainer trained)."""
+    path = _car(request).model_path(request.match_info["name"])
+    return web.FileResponse(
+        path,
+        headers={
+            "Content-Type": "application/octet-stream",
+            "Content-Disposition": f'attachment; filename="{path.name}"',
+        },
     )
 
 
@@ -959,6 +1031,8 @@ def make_app(car: Car, token: str) -> web.Application:
     app.router.add_get("/api/runs/{id}", run_details)
     app.router.add_get("/api/runs/{id}/zip", run_zip)
     app.router.add_delete("/api/runs/{id}", run_delete)
+    app.router.add_put("/api/runs/{id}", run_receive)
+    app.router.add_get("/api/runs/{id}/digest", run_digest)
     app[JOBS] = Jobs()
     app.on_cleanup.append(_close_jobs)
     app[READER] = RunReader(_reader_limits(car), may_run=car.may_read_runs)
@@ -974,6 +1048,7 @@ def make_app(car: Car, token: str) -> web.Application:
     app.router.add_post("/api/train", train_start)
     app.router.add_get("/api/models", models_list)
     app.router.add_post("/api/models", models_upload)
+    app.router.add_get("/api/models/{name}/file", models_file)
     app.router.add_post("/api/models/{name}/activate", models_activate)
     app.router.add_delete("/api/models/{name}", models_delete)
     app.router.add_get("/api/calibration", calibration)

@@ -286,29 +286,41 @@ def keeper(loop: asyncio.AbstractEventLoop, car):
 # -- what the web routes do (rolle.server adapts them to HTTP) --
 
 
-def info(jobs) -> dict:
-    """What the Train panel needs first: can this daemon train, the defaults, a running job."""
+def info(jobs, trainer_url: str = "") -> dict:
+    """What the Train panel needs first: can this daemon train (here or on its trainer),
+    the defaults, a running job."""
     running = jobs.running("train")
     return {
-        "available": trainer_available(),
+        "available": bool(trainer_url) or trainer_available(),
+        "trainer": trainer_url or None,
         "defaults": defaults(),
         "outputs_supported": supports_outputs(),
         "job": None if running is None else running["job"],
     }
 
 
-async def start(car, jobs, body: dict) -> str:
-    """Check a `POST /api/train` body against the car and start the job; its id.
+@dataclass(frozen=True)
+class Request:
+    """A checked `POST /api/train`: the runs (ids and folders), the recipe, the holdout."""
 
-    Refused (no_trainer, bad_message, not_found, busy, storage) changes nothing."""
-    from rolle.jobs import JobBusy
+    run_ids: list[str]
+    run_dirs: list[Path]
+    recipe: Recipe
+    holdout: str | None
+    holdout_dir: Path | None
+    evaluate: bool
 
-    if not trainer_available():
-        raise Refused(
-            codes.NO_TRAINER,
-            "this daemon cannot train: its Python has no PyTorch (install the rolle[train] "
-            "extra; see docs/learning.md)",
-        )
+    def body(self) -> dict:
+        """The request as `POST /api/train` takes it (for a remote trainer)."""
+        body = {"runs": self.run_ids, **self.recipe.as_dict(), "evaluate": self.evaluate}
+        if self.holdout is not None:
+            body["holdout"] = self.holdout
+        return body
+
+
+def check(car, jobs, body: dict) -> Request:
+    """A `POST /api/train` body checked against the car; Refused (bad_message, not_found,
+    busy) changes nothing."""
     run_ids, recipe = parse_recipe(body)
     run_dirs = [car.run_path(r) for r in run_ids]  # not_found for an unknown run
     holdout = body.get("holdout")
@@ -325,14 +337,51 @@ async def start(car, jobs, body: dict) -> str:
         )
     if jobs.running() is not None:
         raise Refused(codes.BUSY, "a job is running; wait for it to finish or cancel it")
+    return Request(run_ids, run_dirs, recipe, holdout, holdout_dir, evaluate)
+
+
+async def stage_model(car) -> tuple[Path, list[dict]]:
+    """A staging path for the new model, under a fresh name, and the models listed."""
     try:
         listed = await car.list_models()
         taken = {m["name"] for m in listed}
-        staged = car.stage_upload(model_name(taken))
+        return car.stage_upload(model_name(taken)), listed
     except OSError as exc:
         raise Refused(codes.STORAGE, f"cannot stage the model: {exc.strerror or exc}") from None
+
+
+def start_job(car, jobs, staged: Path, work) -> str:
+    """Start `work(job)` as the training job; the staged model is removed when it ends."""
+    from rolle.jobs import JobBusy
+
+    def run(job) -> dict:
+        try:
+            return work(job)
+        finally:
+            car.discard_upload(staged)
+
+    try:
+        return jobs.start("train", (staged.name,), run).id
+    except JobBusy as exc:  # another request started one meanwhile
+        car.discard_upload(staged)
+        raise Refused(codes.BUSY, str(exc)) from None
+
+
+async def start(car, jobs, body: dict) -> str:
+    """Check a `POST /api/train` body against the car and start the job; its id.
+
+    (With `[trainer] url` set, rolle.remote_training.start trains there instead.)
+    Refused (no_trainer, bad_message, not_found, busy, storage) changes nothing."""
+    if not trainer_available():
+        raise Refused(
+            codes.NO_TRAINER,
+            "this daemon cannot train: its Python has no PyTorch (install the rolle[train] "
+            "extra; see docs/learning.md) and no [trainer] url is set",
+        )
+    req = check(car, jobs, body)
+    staged, listed = await stage_model(car)
     progress = staged.parent / "progress.jsonl"
-    argv = train_argv(run_dirs, staged, progress, recipe)
+    argv = train_argv(req.run_dirs, staged, progress, req.recipe)
     keep = keeper(asyncio.get_running_loop(), car)
     active = next((m for m in listed if m["active"]), None)
 
@@ -347,22 +396,15 @@ async def start(car, jobs, body: dict) -> str:
             except Refused:  # deleted meanwhile
                 pass
         found = training_eval.evaluate(
-            job, subjects, holdout_dir, lambda path: car.scorer(path, stopping=job.stopping)
+            job, subjects, req.holdout_dir, lambda path: car.scorer(path, stopping=job.stopping)
         )
         training_eval.add_to_card(car.model_path(name), found)
         return found
 
     def work(job) -> dict:
-        job.detail.update(runs=run_ids, recipe=recipe.as_dict(), stage="starting")
-        if holdout is not None:
-            job.detail["holdout"] = holdout
-        try:
-            return run_training(job, argv, staged, progress, keep, after if evaluate else None)
-        finally:
-            car.discard_upload(staged)
+        job.detail.update(runs=req.run_ids, recipe=req.recipe.as_dict(), stage="starting")
+        if req.holdout is not None:
+            job.detail["holdout"] = req.holdout
+        return run_training(job, argv, staged, progress, keep, after if req.evaluate else None)
 
-    try:
-        return jobs.start("train", (staged.name,), work).id
-    except JobBusy as exc:  # another request started one meanwhile
-        car.discard_upload(staged)
-        raise Refused(codes.BUSY, str(exc)) from None
+    return start_job(car, jobs, staged, work)

@@ -194,6 +194,34 @@ class Car:
     async def delete_run(self, run_id: str) -> None:
         await self.runs.delete(run_id)
 
+    async def run_digest(self, run_id: str) -> str:
+        """The run's content digest (rolle.pipeline.runimport), read in a thread."""
+        from rolle.pipeline import runimport
+
+        return await asyncio.to_thread(runimport.run_digest, self.run_path(run_id))
+
+    def incoming_run(self) -> Path:
+        """A private file, beside the runs, for a run that another daemon sends."""
+        from rolle.pipeline import runimport
+
+        return runimport.incoming(self.data_dir)
+
+    async def receive_run(self, run_id: str, zip_path: Path, digest: str | None) -> bool:
+        """Keep a run another daemon sent (a zip in `zip_path`); False if it was already
+        kept with this content. Refused: `bad_run` if unreadable, `busy` while recording."""
+        from rolle.pipeline import runimport
+
+        if self.run_busy(run_id):
+            raise Refused(codes.BUSY, f"run {run_id} is being recorded here")
+        try:
+            stored = await asyncio.to_thread(
+                runimport.receive, self.data_dir, run_id, zip_path, digest
+            )
+        except runimport.BadRun as exc:
+            raise Refused(codes.BAD_RUN, str(exc)) from None
+        log.info("run %s %s", run_id, "received" if stored else "already here, unchanged")
+        return stored
+
     # -- links --
 
     def connect(self, kind: str, name: str = "") -> Session:

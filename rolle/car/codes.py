@@ -33,6 +33,9 @@ UNAUTHORIZED = "unauthorized"  # 401: no or a wrong token
 FORBIDDEN_ORIGIN = "forbidden_origin"  # 403: a request from another site
 TOO_LARGE = "too_large"  # 413: a body over its route's limit
 NO_TRAINER = "no_trainer"  # training asked of a daemon without PyTorch and no trainer set
+BAD_RUN = "bad_run"  # a run sent to a trainer that it cannot read (not a run zip, unsafe names)
+TRAINER_LOST = "trainer_lost"  # the trainer ([trainer] url) cannot be reached or went away
+TRAINER_FAILED = "trainer_failed"  # the trainer refused the work or its training failed
 
 # -- failsafe notices: the car was stopped --
 STOP_PRESSED = "stop_pressed"
@@ -67,6 +70,9 @@ REFUSALS = (
     FORBIDDEN_ORIGIN,
     TOO_LARGE,
     NO_TRAINER,
+    BAD_RUN,
+    TRAINER_LOST,
+    TRAINER_FAILED,
 )
 FAILSAFES = (
     STOP_PRESSED,
