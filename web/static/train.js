@@ -90,7 +90,8 @@ class TrainPanel {
     $("train-throttle").disabled = !info.outputs_supported;
     $("train-throttle").parentElement.title = info.outputs_supported ? "" : "this trainer learns steering only";
     this.start.disabled = !info.available;
-    if (!info.available) this.say("This daemon cannot train: its Python has no PyTorch (install rolle[train]).", "error");
+    if (!info.available) this.say("This daemon cannot train: its Python has no PyTorch (install rolle[train]) and no [trainer] url is set.", "error");
+    else if (info.trainer) this.say(`Trains on ${info.trainer}: the chosen runs are sent there, the model comes back.`, "ok");
     await this.loadRuns();
     if (info.job) this.follow(info.job);
   }
@@ -189,6 +190,8 @@ class TrainPanel {
       j.samples_per_s ? `${Math.round(j.samples_per_s)} samples/s` : null,
       j.state === "running" ? `ETA ${clock(j.eta_s)}` : null,
       j.device ? `on ${j.device}` : null,
+      j.trainer ? `at ${j.trainer}` : null,
+      j.state === "running" && j.sending ? `sending ${j.sending} (${Math.round((j.sent_bytes || 0) / 1e6)} MB)` : null,
       j.state === "running" && /^(validating|evaluating)/.test(j.stage || "") ? j.stage : null,
     ];
     this.stats.textContent = parts.filter(Boolean).join(" · ");
@@ -222,7 +225,7 @@ class TrainPanel {
     } else if (j.state === "cancelled") {
       this.say("Training cancelled: nothing was kept.", "ok");
     } else {
-      this.say(j.error || "training failed", "error");
+      this.say(j.code ? `${j.error} (${j.code})` : j.error || "training failed", "error");
     }
   }
 
