@@ -218,6 +218,21 @@ def start_daemon(tmp_path):
     return factory
 
 
+@pytest.fixture
+def trainer(tmp_path):
+    """A second daemon, `rolle serve` in a subprocess with PyTorch, to train for a car:
+    `url, token = trainer.started()`; `trainer.proc` to kill it."""
+    pytest.importorskip("torch")
+    from test_across_restarts import Serve
+
+    (tmp_path / "trainer").mkdir()
+    serve = Serve(tmp_path / "trainer")
+    try:
+        yield serve
+    finally:
+        serve.stop()
+
+
 @pytest_asyncio.fixture(scope="module", loop_scope="module")
 async def browser():
     """One headless Chromium per browser test file (their marks: browser_helpers.BROWSER_TESTS)."""

@@ -4,6 +4,8 @@ one click, and drive autonomously with it."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 from browser_helpers import BROWSER_TESTS, driving_forward, eventually, expect, opened, screenshot
 
@@ -65,3 +67,56 @@ async def test_a_run_trained_from_the_page_becomes_the_model_that_drives(start_d
 
 async def _status_equals(d, key, value) -> bool:
     return (await d.status())[key] == value
+
+
+async def test_the_cars_page_trains_on_its_trainer_and_drives_with_the_model(
+    start_daemon, browser, trainer, monkeypatch
+):
+    from rolle import training_jobs
+
+    monkeypatch.setattr(training_jobs, "trainer_available", lambda: False)  # a Pi: no PyTorch
+    url, token = trainer.started()
+
+    def runs(d):
+        write_road_run(d.daemon.data_dir, 300, seed=1, run_id="road-car")
+
+    async with opened(start_daemon, browser, before=runs, trainer={"url": url, "token": token}) as (
+        d,
+        _ctx,
+        page,
+        _log,
+    ):
+        await expect(page.locator("#train-panel")).to_contain_text(f"Trains on {url}")
+
+        async def without_evaluation(route):
+            # The evaluation after training (tested above) takes minutes on a loaded machine,
+            # and on a trainer it is the trainer's own: skipped here, the rest as the page sends it.
+            request = route.request
+            if request.method != "POST":
+                return await route.continue_()
+            body = {**json.loads(request.post_data), "evaluate": False}
+            await route.continue_(post_data=json.dumps(body))
+
+        await page.route("**/api/train", without_evaluation)
+        await page.get_by_role("checkbox", name="Train on run road-car").check()
+        await page.fill("#train-epochs", "1")
+        await page.fill("#train-samples", "256")
+        await page.get_by_role("button", name="Start training").click()
+        await expect(page.locator("#train-stats")).to_contain_text(f"at {url}", timeout=60_000)
+        await expect(page.locator("#train-pct")).to_have_text("100%", timeout=180_000)
+        await expect(page.locator("#train-stats")).to_contain_text("epoch 1/1")
+        await expect(page.locator("#train-stats")).to_contain_text("on cpu")
+        assert int(await page.get_attribute("#train-curves", "data-points")) >= 1
+        activate = page.locator("#train-result").get_by_role("button", name="Activate trained-")
+        await expect(activate).to_be_visible(timeout=180_000)
+        name = (await activate.inner_text()).removeprefix("Activate ")
+        item = page.locator(f'#models li[data-model="{name}"]')
+        await expect(item).to_contain_text("learned from 300 frames of run road-car")
+        await screenshot(page, "62-train-on-trainer")
+        await activate.click()
+        await eventually(
+            lambda: _status_equals(d, "model", name), what="the trained model active", timeout=30
+        )
+        await page.get_by_role("button", name="Autonomous").click()
+        await eventually(lambda: _status_equals(d, "mode", "autonomous"), what="autonomous")
+        await eventually(lambda: driving_forward(d), what="the trained model drives")

@@ -15,7 +15,6 @@ import signal
 import zipfile
 
 import pytest
-from test_across_restarts import Serve
 from test_daemon import steer_us, throttle_us, wait_until
 
 from rolle import training_jobs
@@ -148,17 +147,6 @@ def test_a_trainer_url_without_its_token_is_a_config_error():
 
 
 # -- two daemons: the car without PyTorch, the trainer with it --
-
-
-@pytest.fixture
-def trainer(tmp_path):
-    pytest.importorskip("torch")
-    (tmp_path / "trainer").mkdir()
-    serve = Serve(tmp_path / "trainer")
-    try:
-        yield serve
-    finally:
-        serve.stop()
 
 
 async def _train(car, body) -> tuple[int, dict]:
