@@ -12,6 +12,8 @@ import asyncio
 import io
 import json
 import signal
+import subprocess
+import sys
 import zipfile
 
 import pytest
@@ -271,3 +273,15 @@ async def test_a_trainer_that_refuses_the_cars_token_fails_the_job_with_its_code
         assert done["state"] == "error" and done["code"] == codes.TRAINER_FAILED
         assert codes.UNAUTHORIZED in done["error"]
     assert not (daemon.daemon.data_dir / "runs").exists()
+
+
+def test_the_cars_side_of_a_remote_training_needs_no_pytorch():
+    # A Pi has no PyTorch: checking a request and starting a remote job must not import it.
+    code = (
+        "import sys; sys.modules['torch'] = None; sys.modules['onnx'] = None\n"
+        "from rolle import remote_training, training_jobs\n"
+        "assert not training_jobs.trainer_available()\n"
+        "print(training_jobs.parse_recipe({'runs': ['a'], 'epochs': 1})[1].epochs)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "1", out.stderr
