@@ -32,7 +32,7 @@ from rolle.hardware import Hardware, build
 from rolle.hw.camera import Capture, Frame
 from rolle.mailbox import Latest
 from rolle.modelstore import ModelStore
-from rolle.pipeline import runstore
+from rolle.pipeline import runimport, runstore
 from rolle.recording import Recorder
 from rolle.sdnotify import Notifier, watchdog_task
 from rolle.threads import OwnThread
@@ -206,6 +206,7 @@ class Daemon:
         try:
             await self._arm()
             recovered = await asyncio.to_thread(runstore.recover_interrupted, self.data_dir)
+            await asyncio.to_thread(runimport.sweep, self.data_dir)  # cut-off received runs
             for run_id in recovered:
                 log.warning(
                     "run %s was interrupted (crash or power loss); kept what was flushed", run_id

@@ -285,3 +285,13 @@ def test_the_cars_side_of_a_remote_training_needs_no_pytorch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "1", out.stderr
+
+
+async def test_what_a_cut_off_transfer_left_is_removed_at_the_next_start(start_daemon, tmp_path):
+    runs = tmp_path / "data" / "runs"
+    (runs / ".incoming-abc").mkdir(parents=True)
+    (runs / ".incoming-abc" / "x.jpg").write_bytes(b"half")
+    (runs / ".incoming-def.zip").write_bytes(b"half a zip")
+    write_road_run(tmp_path / "data", 10, seed=1, run_id="kept")
+    async with start_daemon() as d:
+        assert _runs_on_disk(d) == ["kept"]

@@ -51,6 +51,21 @@ def incoming(data_dir: Path) -> Path:
     return Path(name)
 
 
+def sweep(data_dir: Path) -> int:
+    """Remove what transfers cut off by a crash left beside the runs (at start: none is
+    arriving then). Returns how many were removed."""
+    root = runs_dir(data_dir)
+    if not root.is_dir():
+        return 0
+    left = [p for p in root.iterdir() if p.name.startswith(INCOMING_PREFIX)]
+    for p in left:
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    return len(left)
+
+
 def _members(zf: zipfile.ZipFile, run_id: str) -> list[zipfile.ZipInfo]:
     files = []
     for info in zf.infolist():
