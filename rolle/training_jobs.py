@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 from datetime import datetime
 from pathlib import Path
 
+from rolle import parentdeath
 from rolle.car import codes
 from rolle.car.codes import Refused
 from rolle.train.card import card_path
@@ -247,8 +248,13 @@ def run_training(job, argv: list[str], staged: Path, progress: Path, keep, after
     history: list = []
     offset = 0
     with open(log_path, "wb") as err:
-        proc = subprocess.Popen(
-            argv, stdin=subprocess.DEVNULL, stdout=err, stderr=err, start_new_session=True
+        proc = subprocess.Popen(  # it dies with the daemon, even a SIGKILLed one
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=err,
+            stderr=err,
+            start_new_session=True,
+            env=parentdeath.child_env(),
         )
     job.detail["pid"] = proc.pid
     log.info("training job %s: process %d", job.id, proc.pid)

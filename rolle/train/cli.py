@@ -12,7 +12,7 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
-from rolle import __version__
+from rolle import __version__, parentdeath
 from rolle.cliargs import fraction, positive_float, positive_int
 from rolle.config import as_dict, load
 from rolle.errors import UserError
@@ -217,6 +217,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def train_command(args) -> int:
+    parentdeath.from_env()  # started by a daemon's training job: end with the daemon
     require_training_extra()
     import torch
 
