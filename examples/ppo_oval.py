@@ -27,6 +27,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import rolle.gym
+import rolle.pipeline.model
 
 TRACK = "oval"
 
@@ -78,7 +79,7 @@ def export_onnx(model: PPO, path: str) -> None:
         )
     proto = onnx.load(path)
     entry = proto.metadata_props.add()
-    entry.key, entry.value = rolle.gym.policies.OUTPUTS_KEY, "steering,throttle"
+    entry.key, entry.value = rolle.pipeline.model.OUTPUTS_KEY, "steering,throttle"
     onnx.save(proto, path)
 
 

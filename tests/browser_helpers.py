@@ -214,7 +214,7 @@ async def opened(
         await page.goto(f"{d.url}/?token={d.token}")
         await connected(page)
         yield d, ctx, page, log
-        assert log.unexpected() == [], "console errors on the page"
+        assert not log.unexpected(), f"console errors on the page: {log.unexpected()}"
 
 
 async def connected(page, timeout: float = 10.0) -> None:

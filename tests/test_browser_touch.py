@@ -67,7 +67,10 @@ async def test_you_steer_the_autonomy_and_the_fps_tags_never_overlap(start_daemo
     # busy machine may hold the page's ticks or the camera back long enough for the usual
     # 0.5 s and 0.25 s to end the autonomous session before the tags are measured.
     lenient = {"failsafe": {"command_timeout_s": 5.0}, "camera": {"source": "sim", "fps": 4}}
-    async with opened(start_daemon, browser, device=device, script=WIRE, **lenient) as (
+    # Recording in autonomous mode: the run list's details of the new run are 503 busy
+    # until the car is back in manual (docs/interfaces.md), which Chromium logs.
+    busy = ["503 (Service Unavailable) [http"]
+    async with opened(start_daemon, browser, device=device, script=WIRE, allow=busy, **lenient) as (
         d,
         _c,
         page,

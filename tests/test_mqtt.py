@@ -415,7 +415,8 @@ async def test_camera_frames_at_camera_hz_only_while_asked(start_daemon, broker)
     async with start_daemon(mqtt=mqtt, **LIGHT) as d:
         async with listening(broker, "RollE_MKII/camera", "RollE_MKII/telemetry") as me:
             await bridge_up(d)
-            assert d.car.viewers == 1  # the bridge asks the daemon for JPEGs
+            # the bridge asks the daemon for JPEGs (its camera task starts once connected)
+            await wait_until(lambda: d.car.viewers == 1, 5)
             await me.wait("RollE_MKII/camera", timeout=5)
             t0 = me.mark()
             await asyncio.sleep(2.0)

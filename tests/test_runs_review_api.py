@@ -141,9 +141,13 @@ async def test_log_carries_modes_and_predictions_where_the_run_has_them(daemon):
 async def test_log_of_a_six_column_run_has_no_predicted_column(daemon):
     run_dir = corrections_run(daemon)
     rows = (run_dir / "driving_log.csv").read_text().splitlines()
-    (run_dir / "driving_log.csv").write_text("\n".join(r.rsplit(",", 1)[0] for r in rows) + "\n")
+    extra = len(rows[0].split(",")) - 6  # predicted, and predicted_throttle since 8 columns
+    (run_dir / "driving_log.csv").write_text(
+        "\n".join(r.rsplit(",", extra)[0] for r in rows) + "\n"
+    )
     cols = json.loads((await get(daemon, "/api/runs/corr/log"))[2])
     assert len(cols["frame"]) == 10 and "predicted" not in cols
+    assert "predicted_throttle" not in cols
 
 
 async def test_log_follows_the_file_while_it_grows(daemon):

@@ -98,7 +98,9 @@ def test_a_wrong_csv_header_is_one_clear_line(tmp_path, capsys):
     log = w.path / "driving_log.csv"
     log.write_text(log.read_text().replace("frame,timestamp,", "index,time,", 1))
     line = _error_line(capsys, ["train", str(w.path), "--out", str(tmp_path / "m.onnx")])
-    assert "header is 'index,time,image,steering,throttle,mode,predicted'" in line
+    assert (
+        "header is 'index,time,image,steering,throttle,mode,predicted,predicted_throttle'" in line
+    )
 
 
 def test_nan_steering_is_one_clear_line(tmp_path, capsys):

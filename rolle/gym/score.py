@@ -46,7 +46,7 @@ def score(
     expert_throttle: float | None = None,
 ) -> dict:
     """Drive one episode of a scoring environment with `policy` (obs -> action) and return
-    what `rolle eval` prints for it, plus `mean_speed_m_s`, and, with `expert_lap`, the
+    what `rolle eval` prints for it (speeds included), and, with `expert_lap`, the
     expert's best lap under the same settings (`expert_best_lap_s`, from `rolle eval`'s own
     expert drive) and `lap_ratio` (the policy's best lap over it; null without laps).
 
@@ -63,9 +63,8 @@ def score(
         obs, _reward, terminated, truncated, info = env.step(policy(obs))
         done = terminated or truncated
     driver = name or getattr(policy, "name", type(policy).__name__)
+    # mean_speed_m_s and max_speed_m_s as `rolle eval` samples them, at every frame
     result = Result.of(env.sim, env.stats, driver, env.max_seconds).to_dict()
-    sim = env.sim
-    result["mean_speed_m_s"] = round(sim.distance_m / env.max_seconds, 3)
     if expert_lap:
         cfg = env.config
         if expert_throttle is not None:
