@@ -143,9 +143,20 @@ export class RunsPanel {
       try {
         this.fill(r.id, await api(`/api/runs/${encodeURIComponent(r.id)}`));
       } catch (err) {
-        if (err.code !== "not_found") this.toast(`Run ${r.id}: ${err.message}`, "error");
+        // busy: the car drives autonomously and run details wait for manual mode
+        // (docs/interfaces.md); the item stays as it is and is filled in later, quietly.
+        if (err.code === "busy") this.retryLater();
+        else if (err.code !== "not_found") this.toast(`Run ${r.id}: ${err.message}`, "error");
       }
     }
+  }
+
+  retryLater() {
+    if (this.retry) return;
+    this.retry = setTimeout(() => {
+      this.retry = null;
+      this.load();
+    }, 5000);
   }
 
   item(r) {
