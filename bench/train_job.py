@@ -1,6 +1,7 @@
 """A training job from the page against `rolle train` on the same data; prints medians.
 
-    python bench/train_job.py [--rounds 3] [--samples 3200] [--frames 400]
+    python bench/train_job.py [--rounds 3] [--samples 3200] [--frames 400] [--latency-rounds 3]
+        [--messages 1000] [--skip-throughput]
 
 A and B interleaved, `--rounds` times each, on the same synthetic runs and recipe
 (1 epoch of `--samples` augmented samples, batch 64, no evaluation):
@@ -8,6 +9,9 @@ A and B interleaved, `--rounds` times each, on the same synthetic runs and recip
   B. `POST /api/train` on a simulator daemon running in this process (the camera, the
      drive loop and the web server live), the child at nice 19.
 Each reports the epoch's samples/s as `rolle train` measures it (its progress line).
+Then the car's control latency (websocket `drive` -> PCA9685 write, 4 viewers in another
+process, as bench/control_latency.py measures it, the daemon in its own thread) with no
+job, and while a training job runs, `--latency-rounds` times each, interleaved.
 Also the fraction of the CPU's FP32 peak the training uses: PilotNet is about 27 M
 multiply-adds forward per sample, training about 3x that (forward, and backward for
 inputs and weights), 2 FLOP each; --peak-gflops (default 190, this machine's AVX2 FP32
@@ -29,6 +33,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from control_latency import TOKEN as LATENCY_TOKEN  # noqa: E402
+from control_latency import measure_latency, percentile, start_daemon_thread  # noqa: E402
 
 from rolle.train.feed import read_new  # noqa: E402
 from rolle.train.synthetic import write_road_run  # noqa: E402
@@ -115,6 +123,89 @@ async def main_async(args) -> int:
     return 0
 
 
+def latency_round(daemon, url: str, messages: int, run_ids: list[str] | None) -> dict:
+    """Control latency with 4 viewers; with `run_ids`, while a training job on them runs
+    (started first, measured once it trains, cancelled after)."""
+    import aiohttp
+
+    headers = {"Authorization": f"Bearer {LATENCY_TOKEN}"}
+
+    async def job_call(method: str, path: str, body=None) -> dict:
+        async with aiohttp.ClientSession() as s:
+            async with s.request(method, url + path, json=body, headers=headers) as r:
+                return await r.json()
+
+    job = None
+    if run_ids:
+        body = {"runs": run_ids, "epochs": 1, "samples_per_epoch": 10**6, "evaluate": False}
+        job = asyncio.run(job_call("POST", "/api/train", body))["job"]
+        deadline = time.monotonic() + 120
+        while asyncio.run(job_call("GET", f"/api/jobs/{job}")).get("stage") != "training":
+            if time.monotonic() > deadline:
+                raise SystemExit("the training job did not start training within 120 s")
+            time.sleep(0.3)
+    est = messages * 0.006 + 6
+    view = subprocess.Popen(
+        [sys.executable, str(ROOT / "bench" / "control_latency.py"), "--viewer-process", url,
+         "--viewers", "4", "--viewer-seconds", str(est)],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    time.sleep(2.0)
+    try:
+        lat = asyncio.run(measure_latency(daemon, messages))
+    finally:
+        view.communicate(timeout=est + 30)
+        if job:
+            state = asyncio.run(job_call("GET", f"/api/jobs/{job}"))
+            asyncio.run(job_call("DELETE", f"/api/jobs/{job}"))
+            if state["state"] != "running":
+                raise SystemExit(f"the training job ended {state['state']} while measured")
+    return {"p50_ms": float(np.median(lat)), "p99_ms": percentile(lat, 99)}
+
+
+def latency_phase(args) -> dict:
+    from rolle.config import Config
+
+    with tempfile.TemporaryDirectory() as tmp_name:
+        data = Path(tmp_name) / "data"
+        ids = [
+            write_road_run(data, args.frames, seed=i, run_id=f"lat-{i}").path.name for i in range(3)
+        ]
+        cfg = Config().replace(
+            server={"host": "127.0.0.1", "port": 0, "token": LATENCY_TOKEN},
+            record={"data_dir": str(data)},
+            camera={"source": "sim"},
+        )
+        daemon, loop, thread = start_daemon_thread(cfg)
+        url = f"http://127.0.0.1:{daemon.port}"
+        idle, training = [], []
+        try:
+            for i in range(args.latency_rounds):
+                idle.append(latency_round(daemon, url, args.messages, None))
+                training.append(latency_round(daemon, url, args.messages, ids))
+                print(
+                    f"latency round {i + 1}: p99 {idle[-1]['p99_ms']:.2f} ms without a job, "
+                    f"{training[-1]['p99_ms']:.2f} ms while one trains",
+                    flush=True,
+                )
+        finally:
+            loop.call_soon_threadsafe(daemon.request_stop)
+            thread.join(30)
+            daemon.hw.close()
+
+    def med(rounds: list[dict], key: str) -> float:
+        return round(float(np.median([r[key] for r in rounds])), 3)
+
+    out = {k: {q: med(v, q) for q in ("p50_ms", "p99_ms")} for k, v in
+           (("no_job", idle), ("training", training))}  # fmt: skip
+    print(
+        f"control latency, medians of {args.latency_rounds} rounds: without a job p50 "
+        f"{out['no_job']['p50_ms']} ms, p99 {out['no_job']['p99_ms']} ms; while a training job "
+        f"runs p50 {out['training']['p50_ms']} ms, p99 {out['training']['p99_ms']} ms"
+    )
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -123,8 +214,14 @@ def main() -> int:
     ap.add_argument("--samples", type=int, default=3200, help="samples in the one epoch")
     ap.add_argument("--frames", type=int, default=400, help="frames in each of 3 runs")
     ap.add_argument("--peak-gflops", type=float, default=190.0, help="the CPU's FP32 peak")
+    ap.add_argument("--messages", type=int, default=1000, help="drives per latency round")
+    ap.add_argument("--latency-rounds", type=int, default=3, help="0: no latency phase")
+    ap.add_argument("--skip-throughput", action="store_true", help="the latency phase only")
+    args = ap.parse_args()
     started = time.monotonic()
-    code = asyncio.run(main_async(ap.parse_args()))
+    code = 0 if args.skip_throughput else asyncio.run(main_async(args))
+    if code == 0 and args.latency_rounds > 0:
+        print(json.dumps({"latency": latency_phase(args)}))
     print(f"({time.monotonic() - started:.0f} s in all)")
     return code
 
