@@ -27,8 +27,14 @@ from pathlib import Path
 import numpy as np
 
 
-def conditions(seed: int) -> dict[str, dict]:
-    """The config sections of one run, drawn from its seed (same seed, same run)."""
+def conditions(seed: int, top_throttle: float | None = None) -> dict[str, dict]:
+    """The config sections of one run, drawn from its seed (same seed, same run).
+
+    With `top_throttle`, every run's expert may reach that throttle (and `[throttle]
+    max_forward` is 1.0), so the recorded throttle is the grip-aware speed profile's
+    everywhere: the labels of a model that learns its speed (issue 21), and the extra
+    latency is a third of the draw. The draws are the same either way, so the worlds
+    are too."""
     rng = np.random.default_rng([seed, 0x706C616E])  # "plan"
     sim: dict[str, object] = {
         "randomize": bool(rng.random() < 0.8),
@@ -44,7 +50,12 @@ def conditions(seed: int) -> dict[str, dict]:
         "latency_s": round(float(rng.uniform(0.0, 0.12)), 3),
     }
     throttle = float(rng.choice([0.3, 0.3, 0.3, 0.4, 0.5]))
-    return {"sim": sim, "autopilot": {"throttle": throttle}}
+    if top_throttle is None:
+        return {"sim": sim, "autopilot": {"throttle": throttle}}
+    # At the grip limit the expert, who plans for the car's own latency only, leaves the
+    # path every 5 s with 70 ms or more on top: a third of the draw (0 to 0.04 s) keeps it on.
+    sim["latency_s"] = round(float(sim["latency_s"]) / 3, 3)
+    return {"sim": sim, "autopilot": {"throttle": top_throttle}, "throttle": {"max_forward": 1.0}}
 
 
 def toml(sections: dict[str, dict]) -> str:
@@ -64,6 +75,20 @@ def main(argv=None) -> int:
     ap.add_argument("--work", required=True, help="scratch folder (configs/ and data/)")
     ap.add_argument("--seconds", type=float, required=True, help="simulated seconds per run")
     ap.add_argument("--rolle", default="rolle", help="the rolle command (default: rolle)")
+    ap.add_argument(
+        "--top-throttle",
+        type=float,
+        default=None,
+        help="every run's expert may reach this throttle, with [throttle] max_forward = 1.0 "
+        "(default: drawn from the seed, 0.3 to 0.5)",
+    )
+    ap.add_argument(
+        "--noise",
+        type=float,
+        default=None,
+        help="rolle collect's steering noise (default: its own, 0.2; at a top throttle of "
+        "1.0 that weave leaves the path about every 4 s, 0.1 does not)",
+    )
     ap.add_argument("runs", nargs="+", metavar="TRACK:SEED")
     args = ap.parse_args(argv)
     work = Path(args.work)
@@ -72,7 +97,7 @@ def main(argv=None) -> int:
         track, _, seed_text = spec.rpartition(":")
         seed = int(seed_text)
         name = f"{Path(track).stem}-{seed}"
-        sections = conditions(seed)
+        sections = conditions(seed, args.top_throttle)
         cfg = work / "configs" / f"{name}.toml"
         cfg.write_text(toml(sections), encoding="utf-8")
         s = sections["sim"]
@@ -88,6 +113,8 @@ def main(argv=None) -> int:
             continue
         cmd = [args.rolle, "collect", "--track", track, "--seconds", f"{args.seconds:g}"]
         cmd += ["--seed", str(seed), "--config", str(cfg), "--data-dir", str(out)]
+        if args.noise is not None:
+            cmd += ["--noise", f"{args.noise:g}"]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     return 0
 

@@ -37,7 +37,8 @@ def evaluate(model: str, track: str, seconds: float, seed: int, config: str | No
     if config:
         cmd += ["--config", config]
     t = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    # this Python's rolle, found with or without its environment's bin/ on PATH
+    proc = subprocess.run([sys.executable, "-m", *cmd], capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed: {proc.stderr.strip()}")
     result = json.loads(proc.stdout.strip().splitlines()[-1])
