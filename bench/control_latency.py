@@ -64,6 +64,19 @@ def start_daemon_thread(cfg: Config):
     return daemon, loop, thread
 
 
+def start_viewers(url: str, n: int, seconds: float) -> subprocess.Popen:
+    """`n` viewers of the daemon at `url` for `seconds`, in a process of their own (their
+    frame decoding does not compete for the measuring process's GIL); give them 2 s to
+    connect. `communicate()` gives their JSON line of fps."""
+    proc = subprocess.Popen(
+        [sys.executable, str(Path(__file__).resolve()), "--viewer-process", url,
+         "--viewers", str(n), "--viewer-seconds", str(seconds)],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    time.sleep(2.0)
+    return proc
+
+
 async def viewers(url: str, n: int, seconds: float) -> None:
     """Run n viewers that count frames; print one JSON line of fps per viewer."""
     async with aiohttp.ClientSession() as s:
@@ -221,12 +234,7 @@ def main() -> None:
         daemon, loop, thread = start_daemon_thread(cfg)
         url = f"http://127.0.0.1:{daemon.port}"
         est = args.messages * 0.006 * (2 if args.takeover else 1) + 8
-        view = subprocess.Popen(
-            [sys.executable, __file__, "--viewer-process", url, "--viewers", str(args.viewers),
-             "--viewer-seconds", str(est)],
-            stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        time.sleep(2.0)
+        view = start_viewers(url, args.viewers, est)
         lat = asyncio.run(measure_latency(daemon, args.messages))
         inference: list[float] = []
         lat_takeover = (

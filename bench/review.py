@@ -29,7 +29,6 @@ import asyncio
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -44,7 +43,12 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from control_latency import measure_latency, percentile, start_daemon_thread  # noqa: E402
+from control_latency import (  # noqa: E402
+    measure_latency,
+    percentile,
+    start_daemon_thread,
+    start_viewers,
+)
 from serve import TOKEN  # noqa: E402
 
 from rolle.config import Config  # noqa: E402
@@ -255,12 +259,7 @@ async def job_state(url: str, job: str) -> dict:
 
 def latency_with_viewers(daemon, url: str, messages: int) -> list[float]:
     est = messages * 0.006 + 6
-    view = subprocess.Popen(
-        [sys.executable, str(ROOT / "bench" / "control_latency.py"), "--viewer-process", url,
-         "--viewers", "4", "--viewer-seconds", str(est)],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    time.sleep(2.0)
+    view = start_viewers(url, 4, est)
     lat = asyncio.run(measure_latency(daemon, messages))
     view.communicate(timeout=est + 30)
     return lat

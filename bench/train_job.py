@@ -36,7 +36,12 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from control_latency import TOKEN as LATENCY_TOKEN  # noqa: E402
-from control_latency import measure_latency, percentile, start_daemon_thread  # noqa: E402
+from control_latency import (  # noqa: E402
+    measure_latency,
+    percentile,
+    start_daemon_thread,
+    start_viewers,
+)
 
 from rolle.train.feed import read_new  # noqa: E402
 from rolle.train.synthetic import write_road_run  # noqa: E402
@@ -145,12 +150,7 @@ def latency_round(daemon, url: str, messages: int, run_ids: list[str] | None) ->
                 raise SystemExit("the training job did not start training within 120 s")
             time.sleep(0.3)
     est = messages * 0.006 + 6
-    view = subprocess.Popen(
-        [sys.executable, str(ROOT / "bench" / "control_latency.py"), "--viewer-process", url,
-         "--viewers", "4", "--viewer-seconds", str(est)],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    time.sleep(2.0)
+    view = start_viewers(url, 4, est)
     try:
         lat = asyncio.run(measure_latency(daemon, messages))
     finally:
