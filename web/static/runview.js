@@ -25,6 +25,9 @@ const COLORS = {
   throttle: "#4ade80",
   recorded: "#f59e0b",
   scored: "#e879f9",
+  // the model's throttle, beside the driver's green: dashed as it drove, teal once scored
+  recordedThrottle: "#bef264",
+  scoredThrottle: "#2dd4bf",
   takeover: "rgba(239, 68, 68, .26)",
   autonomous: "rgba(245, 158, 11, .16)",
   excluded: "rgba(3, 6, 10, .62)",
@@ -170,10 +173,19 @@ export class RunView {
     this.hudMode = el("span", { class: "tag rv-mode" });
     this.readout = el("dl", { class: "readouts rv-readouts" });
     this.values = {};
-    for (const [key, label] of [["steering", "Steering"], ["throttle", "Throttle"], ["recorded", "Predicted (recorded)"], ["scored", "Model (scored)"]]) {
-      const dd = el("dd", { id: `rv-${key}`, text: "–" });
+    this.valueRows = {};
+    for (const [key, id, label] of [
+      ["steering", "steering", "Steering"],
+      ["throttle", "throttle", "Throttle"],
+      ["recorded", "recorded", "Predicted (recorded)"],
+      ["scored", "scored", "Model (scored)"],
+      ["recordedThrottle", "recorded-throttle", "Predicted throttle (recorded)"],
+      ["scoredThrottle", "scored-throttle", "Model throttle (scored)"],
+    ]) {
+      const dd = el("dd", { id: `rv-${id}`, text: "–" });
       this.values[key] = dd;
-      this.readout.append(el("div", {}, el("dt", { text: label }), dd));
+      this.valueRows[key] = el("div", {}, el("dt", { text: label }), dd);
+      this.readout.append(this.valueRows[key]);
     }
 
     this.play = el("button", { type: "button", class: "small rv-play", text: "Play", onclick: () => this.toggle() });
@@ -229,6 +241,12 @@ export class RunView {
     this.scoreText = el("p", { class: "rv-score muted", text: "Score a model to draw its steering over the driver's." });
     this.moments = el("ol", { class: "rv-moments" });
 
+    // The model's throttle has a key only where the run or the score has it: a steering-only
+    // run looks as it always did.
+    this.keys = {
+      recordedThrottle: el("span", { class: "k k-recorded-throttle", text: "predicted throttle (recorded)" }),
+      scoredThrottle: el("span", { class: "k k-scored-throttle", text: "model throttle (scored)" }),
+    };
     const legend = el(
       "p",
       { class: "rv-legend" },
@@ -236,6 +254,8 @@ export class RunView {
       el("span", { class: "k k-throttle", text: "throttle" }),
       el("span", { class: "k k-recorded", text: "predicted (recorded)" }),
       el("span", { class: "k k-scored", text: "model (scored)" }),
+      this.keys.recordedThrottle,
+      this.keys.scoredThrottle,
       el("span", { class: "k k-takeover", text: "takeover" }),
       el("span", { class: "k k-autonomous", text: "autonomous" }),
       el("span", { class: "k k-excluded", text: "excluded" }),
@@ -290,6 +310,7 @@ export class RunView {
     const gen = ++this.generation;
     this.stopPlaying();
     Object.assign(this, { id, log: null, score: null, info: null, selection: null, drawnFrame: null, cursor: 0, freshest: null });
+    this.showThrottleKeys();
     this.root.hidden = false;
     this.root.dataset.run = id;
     this.root.dataset.state = "loading";
@@ -317,6 +338,7 @@ export class RunView {
     this.log = log;
     this.info = { frames: log.frame.length, excluded_frames: 0 };
     this.excluded = [];
+    this.showThrottleKeys();
     this.targets = new Set(); // frames recently wanted under the cursor
     this.freshest = null; // the last of them to arrive
     this.frames = new Frames((n) => `${base}/frames/${n}`, (n) => {
@@ -469,6 +491,18 @@ export class RunView {
     this.values.throttle.textContent = fmt(L.throttle[i]);
     this.values.recorded.textContent = fmt(L.predicted?.[i]);
     this.values.scored.textContent = fmt(this.score?.predicted?.[i]);
+    this.values.recordedThrottle.textContent = fmt(L.predicted_throttle?.[i]);
+    this.values.scoredThrottle.textContent = fmt(this.score?.predicted_throttle?.[i]);
+  }
+
+  // The model's throttle, in the key and the readouts, only when the run recorded one or the
+  // scored model predicts one.
+  showThrottleKeys() {
+    const has = { recordedThrottle: !!this.log?.predicted_throttle, scoredThrottle: !!this.score?.predicted_throttle };
+    for (const [key, on] of Object.entries(has)) {
+      this.keys[key].hidden = !on;
+      this.valueRows[key].hidden = !on;
+    }
   }
 
   // -- playback at the recorded rate --
@@ -643,6 +677,8 @@ export class RunView {
     }
     const series = [
       [L.throttle, COLORS.throttle, 1, []],
+      [L.predicted_throttle, COLORS.recordedThrottle, 1.5, [5, 4]],
+      [this.score?.predicted_throttle, COLORS.scoredThrottle, 1.5, []],
       [L.predicted, COLORS.recorded, 1.5, [5, 4]],
       [L.steering, COLORS.steering, 2, []],
       [this.score?.predicted, COLORS.scored, 2, []],
@@ -971,6 +1007,7 @@ export class RunView {
         if (state.state === "done") {
           this.score = { ...state.result, model };
           this.background = null;
+          this.showThrottleKeys();
           this.scoreSummary();
           this.readouts();
           this.requestRender();
@@ -992,37 +1029,49 @@ export class RunView {
     }
   }
 
-  // MSE and mean absolute error as the car computed them; recomputed here over the same
-  // frames (kept, steered by a person) once the exclusions change after scoring.
+  // MSE and mean absolute error as the car computed them (the throttle's too, when the model
+  // predicts it); recomputed here over the same frames (kept, steered by a person) once the
+  // exclusions change after scoring.
   scoreSummary() {
     const s = this.score;
     if (!s) return;
     const same = JSON.stringify(s.excluded) === JSON.stringify(this.excluded);
-    let { mse, mae, frames } = s;
+    const thr = s.predicted_throttle;
+    let { mse, mae, frames, throttle_mse: tMse, throttle_mae: tMae } = s;
     if (!same) {
       const out = excludedSet(this.excluded);
       const L = this.log;
-      let sq = 0;
-      let ab = 0;
+      const sum = { sq: 0, ab: 0, tSq: 0, tAb: 0 };
       frames = 0;
       for (let i = 0; i < L.frame.length; i++) {
         if (L.mode[i] === "autonomous" || out(L.frame[i])) continue;
         const d = s.predicted[i] - L.steering[i];
-        sq += d * d;
-        ab += Math.abs(d);
+        sum.sq += d * d;
+        sum.ab += Math.abs(d);
+        if (thr) {
+          const t = thr[i] - L.throttle[i];
+          sum.tSq += t * t;
+          sum.tAb += Math.abs(t);
+        }
         frames++;
       }
-      mse = frames ? sq / frames : null;
-      mae = frames ? ab / frames : null;
+      mse = frames ? sum.sq / frames : null;
+      mae = frames ? sum.ab / frames : null;
+      tMse = frames ? sum.tSq / frames : null;
+      tMae = frames ? sum.tAb / frames : null;
     }
     const num = (v) => (v === null || v === undefined ? "–" : v.toFixed(4));
+    const throttle = thr
+      ? [` Throttle: MSE `, el("b", { class: "rv-throttle-mse", text: num(tMse) }), ` · mean abs. error `, el("b", { class: "rv-throttle-mae", text: num(tMae) }), "."]
+      : [];
     this.scoreText.replaceChildren(
       el("strong", { text: s.model }),
-      ` against the driver: MSE `,
+      ` against the driver: ${thr ? "steering " : ""}MSE `,
       el("b", { class: "rv-mse", text: num(mse) }),
       ` · mean abs. error `,
       el("b", { class: "rv-mae", text: num(mae) }),
       ` over ${frames} frames${same ? "" : " (recomputed for the current exclusions)"}.`,
+      ...throttle,
     );
     this.root.dataset.mse = mse === null ? "" : String(mse);
     const out = excludedSet(this.excluded);
