@@ -18,6 +18,7 @@ import pytest
 from browser_helpers import (
     BROWSER_TESTS,
     SIZES,
+    WIDE,
     ConsoleLog,
     eventually,
     expect,
@@ -39,6 +40,14 @@ DESKTOP = {"width": 1280, "height": 900}
 @pytest.fixture(scope="module")
 def model_file(tmp_path_factory):
     return tiny_model(tmp_path_factory.mktemp("models") / "quarter.onnx", steering=0.25)
+
+
+@pytest.fixture(scope="module")
+def throttle_model(tmp_path_factory):
+    """A two-output model: steering 0.25 and throttle 0.4 for every frame."""
+    return tiny_model(
+        tmp_path_factory.mktemp("models") / "speedy.onnx", steering=0.25, throttle=0.4
+    )
 
 
 @contextlib.asynccontextmanager
@@ -287,6 +296,11 @@ async def test_scoring_with_a_model_draws_its_curve_and_agrees_with_rolle_score(
         await expect(page.locator(".rv-mse")).to_be_visible(timeout=120_000)
         assert await colour_pixels(page, (232, 121, 249)) > 200  # the second curve
         await expect(page.locator("#rv-scored")).to_have_text("+0.250")
+        # A steering-only model: not a word about throttle, no throttle key or readout.
+        assert "throttle" not in (await page.locator(".rv-score").inner_text()).lower()
+        await expect(page.locator(".rv-throttle-mae")).to_have_count(0)
+        await expect(page.locator(".k-scored-throttle")).to_be_hidden()
+        await expect(page.locator("#rv-scored-throttle")).to_be_hidden()
         page_mse = float(await page.locator(".rv-mse").inner_text())
         await screenshot(page, "22-runview-scored", full_page=True)
         # the moments of most disagreement link to their frames
@@ -361,6 +375,128 @@ async def test_modes_show_as_bands_and_the_runs_panel_shows_the_takeover_share(
         await expect(page.locator("#rv-recorded")).to_have_text("+0.100")
         # the takeover band is drawn in its colour, blended over the background
         assert await colour_pixels(page, (72, 30, 35), tolerance=30) > 200
+
+
+# -- the model's throttle --
+
+RECORDED_THROTTLE = (190, 242, 100)  # COLORS.recordedThrottle in runview.js
+SCORED_THROTTLE = (45, 212, 191)  # COLORS.scoredThrottle
+
+
+def driven_by_a_throttle_model(root):
+    """100 frames the driver drove, then 100 a two-output model drove (steering 0.1, throttle
+    0.35), with both its answers in the CSV's predicted and predicted_throttle columns."""
+    w = RunWriter.create(root, run_meta(Config(), "test"), fsync=False, run_id="road")
+    img = np.full((120, 160, 3), 90, np.uint8)
+    for i in range(200):
+        if i < 100:
+            w.write(1000.0 + i / 20, img, 0.0, 0.3, "manual")
+        else:
+            w.write(1000.0 + i / 20, img, 0.1, 0.35, "autonomous", 0.1, 0.35)
+    w.close()
+
+
+async def legend(page) -> list[str]:
+    return await page.locator(".rv-legend .k:visible").all_inner_texts()
+
+
+async def inside_the_run_view(page, selector: str) -> bool:
+    view = await page.locator("#runview").bounding_box()
+    box = await page.locator(selector).bounding_box()
+    return view["x"] <= box["x"] and box["x"] + box["width"] <= view["x"] + view["width"] + 0.5
+
+
+@SIZES
+async def test_a_run_driven_by_a_throttle_model_shows_the_models_throttle_in_the_key_and_readout(
+    start_daemon, browser, device
+):
+    async with run_view(
+        start_daemon, browser, make_run=driven_by_a_throttle_model, device=device
+    ) as (_d, page):
+        key = page.locator(".k-recorded-throttle")
+        await expect(key).to_be_visible()
+        await expect(key).to_have_text("predicted throttle (recorded)")
+        value = page.locator("#rv-recorded-throttle")
+        await expect(value).to_have_text("–")  # frame 0: the driver drove, no model
+        await page.locator("#runview").focus()
+        await page.keyboard.press("End")
+        await expect(value).to_have_text("+0.350")
+        await expect(page.locator("#rv-recorded")).to_have_text("+0.100")
+        await expect(page.locator("#rv-throttle")).to_have_text("+0.350")
+        # No score yet: no scored throttle anywhere.
+        await expect(page.locator(".k-scored-throttle")).to_be_hidden()
+        await expect(page.locator("#rv-scored-throttle")).to_be_hidden()
+        # Its dashed curve is drawn in its own colour, and nothing spills out of the view.
+        assert await colour_pixels(page, RECORDED_THROTTLE, tolerance=30) > 40
+        for selector in (".k-recorded-throttle", "#rv-recorded-throttle"):
+            assert await inside_the_run_view(page, selector), selector
+        await screenshot(page, f"24-runview-throttle-{device['viewport']['width']}", full_page=True)
+
+
+async def test_a_run_without_a_recorded_throttle_shows_no_model_throttle(start_daemon, browser):
+    async with run_view(start_daemon, browser, device=WIDE) as (_d, page):
+        assert await legend(page) == [
+            "steering",
+            "throttle",
+            "predicted (recorded)",
+            "model (scored)",
+            "takeover",
+            "autonomous",
+            "excluded",
+        ]
+        await expect(page.locator("#rv-recorded-throttle")).to_be_hidden()
+        await expect(page.locator("#rv-scored-throttle")).to_be_hidden()
+        assert "throttle (recorded)" not in await page.locator(".rv-readouts").inner_text()
+        assert await colour_pixels(page, RECORDED_THROTTLE, tolerance=30) == 0
+
+
+@SIZES
+async def test_scoring_a_throttle_model_reports_its_throttle_error_as_the_job_and_rolle_score_do(
+    start_daemon, browser, throttle_model, capsys, device
+):
+    def varying(root):
+        write_road_run(root, FRAMES, seed=5, run_id="road", varying_throttle=True)
+
+    async with run_view(
+        start_daemon, browser, make_run=varying, models=[throttle_model], device=device
+    ) as (d, page):
+        before = await colour_pixels(page, SCORED_THROTTLE, tolerance=30)  # a stray edge pixel
+        assert before < 10
+        await page.locator(".rv-model").select_option("speedy.onnx")
+        async with page.expect_response(lambda r: r.url.endswith("/score")) as posted:
+            await page.get_by_role("button", name="Score the model against this run").click()
+        job = (await (await posted.value).json())["job"]
+        # slow beside other busy processes: see the steering score's test
+        await expect(page.locator(".rv-throttle-mae")).to_be_visible(timeout=120_000)
+        async with d.session.get(f"{d.url}/api/jobs/{job}", headers=d.headers) as r:
+            result = (await r.json())["result"]
+        assert result["throttle_mae"] > 0.01  # the driver's throttle varies, the model's not
+        await expect(page.locator(".rv-throttle-mae")).to_have_text(f"{result['throttle_mae']:.4f}")
+        await expect(page.locator(".rv-throttle-mse")).to_have_text(f"{result['throttle_mse']:.4f}")
+        await expect(page.locator(".rv-mae")).to_have_text(f"{result['mae']:.4f}")
+        await expect(page.locator(".rv-score")).to_contain_text("Throttle: MSE")
+        await expect(page.locator(".k-scored-throttle")).to_be_visible()
+        await expect(page.locator("#rv-scored-throttle")).to_have_text("+0.400")
+        assert await colour_pixels(page, SCORED_THROTTLE, tolerance=30) > before + 200
+        assert await inside_the_run_view(page, ".rv-score")
+        await screenshot(
+            page, f"25-runview-throttle-scored-{device['viewport']['width']}", full_page=True
+        )
+
+        run_dir = d.daemon.data_dir / "runs" / "road"
+        assert main(["score", "--model", str(throttle_model), str(run_dir)]) == 0
+        cli = json.loads(capsys.readouterr().out.splitlines()[0])
+        assert f"{cli['throttle_mae']:.4f}" == f"{result['throttle_mae']:.4f}"
+
+        # excluded after scoring: the throttle error is recomputed over the kept frames too
+        await drag_on_curves(page, 0.1, 0.3)
+        await page.get_by_role("button", name="Exclude selection").click()
+        await expect(page.locator(".rv-score")).to_contain_text("recomputed", timeout=5000)
+        assert main(["score", "--model", str(throttle_model), str(run_dir)]) == 0
+        cli = json.loads(capsys.readouterr().out.splitlines()[0])
+        assert f"{cli['throttle_mae']:.4f}" != f"{result['throttle_mae']:.4f}"
+        await expect(page.locator(".rv-throttle-mae")).to_have_text(f"{cli['throttle_mae']:.4f}")
+        await expect(page.locator(".rv-throttle-mse")).to_have_text(f"{cli['throttle_mse']:.4f}")
 
 
 async def colour_pixels(page, rgb, tolerance: int = 40) -> int:
