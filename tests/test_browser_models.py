@@ -27,7 +27,20 @@ def models(tmp_path_factory):
     return {
         "mine": tiny_model(root / "mine.onnx", steering=0.1),
         "mine-v2": tiny_model(root / "v2" / "mine.onnx", steering=0.6),
+        "speedy": tiny_model(root / "speedy.onnx", steering=0.1, throttle=0.5),
+        "shipped outputs": shipped_outputs(),
     }
+
+
+def shipped_outputs() -> str:
+    """The shipped model's outputs as the panel words them, from its file."""
+    import onnx
+
+    from rolle.resources import default_model
+
+    graph = onnx.load(str(default_model())).graph
+    width = graph.output[0].type.tensor_type.shape.dim[1].dim_value
+    return "steering, throttle [N,2]" if width == 2 else "steering [N,1]"
 
 
 async def upload(page, path) -> None:
@@ -47,7 +60,7 @@ async def test_each_model_shows_its_date_size_outputs_and_validation(
     async with opened(start_daemon, browser, device=device) as (_d, _c, page, _l):
         shipped = item(page, "pilotnet.onnx")
         await expect(shipped).to_contain_text("1.0 MB · shipped · trained")
-        await expect(shipped).to_contain_text("outputs: steering [N,1]")
+        await expect(shipped).to_contain_text(f"outputs: {models['shipped outputs']}")
         await expect(shipped).to_contain_text("validated (")
         await expect(
             shipped.get_by_role("button", name="Delete model pilotnet.onnx")
@@ -57,6 +70,8 @@ async def test_each_model_shows_its_date_size_outputs_and_validation(
         await expect(mine).to_contain_text("outputs: steering [N,1]")
         await expect(mine).to_contain_text("validated (")
         await expect(mine).to_contain_text("file of")  # no training date: the file's
+        await upload(page, models["speedy"])  # a model that chooses its speed says so
+        await expect(item(page, "speedy.onnx")).to_contain_text("outputs: steering, throttle [N,2]")
         # Nothing in the panel is wider than the screen.
         wide = await page.evaluate(
             "[...document.querySelectorAll('#models-panel *')].filter((n) =>"

@@ -241,11 +241,15 @@ export class RunsPanel {
   }
 }
 
-// A model's outputs as the car read them from its file: "steering [N,1]", one per output.
+// A model's outputs as the car read them from its file: "steering [N,1]", one per output;
+// the one [N,2] output of a model that chooses its speed as "steering, throttle [N,2]".
 function outputsText(outputs) {
   if (!Array.isArray(outputs)) return "outputs unknown";
   if (!outputs.length) return "no outputs";
   const shape = (o) => (Array.isArray(o.shape) ? `[${o.shape.map((d) => d ?? "?").join(",")}]` : "");
+  if (outputs.length === 1 && Array.isArray(outputs[0].shape) && outputs[0].shape[1] === 2) {
+    return `steering, throttle ${shape(outputs[0])}`;
+  }
   return outputs.map((o) => `${o.name || "(unnamed)"} ${shape(o)}`.trim()).join(", ");
 }
 
