@@ -113,3 +113,18 @@ def test_channel_writes_decode_history():
         pwm.set_pulse_us(8, us)
     assert [round(v, -1) for v in channel_writes(bus, 8)] == [1500, 1600, 1400]
     assert isinstance(bus.log[-1], Write)
+
+
+def test_the_fake_bus_log_stays_bounded_and_keeps_the_newest_writes(monkeypatch):
+    from rolle.hw import fakebus
+
+    monkeypatch.setattr(fakebus, "LOG_KEEP", 50)
+    bus = FakeBus()
+    pwm = PCA9685(bus)
+    pwm.init()
+    for i in range(1000):  # a simulator daemon left running writes a pulse every frame
+        pwm.set_pulse_us(8, 1000 + i)
+        assert len(bus.log) <= 100
+    assert len(bus.log) >= 50
+    assert channel_writes(bus, 8)[-1] == pytest.approx(1999, abs=pwm.period_us / 4096)
+    assert pulse_us(bus, 8) == pytest.approx(1999, abs=pwm.period_us / 4096)

@@ -96,6 +96,11 @@ class FakePCA9685:
         return 0.0 if self.sleeping else self.pulse_us(channel)
 
 
+# The write log keeps the newest LOG_KEEP writes at least and at most twice as many: a
+# simulator daemon left running for days writes a pulse or two every frame.
+LOG_KEEP = 100_000
+
+
 class FakeBus:
     """Implements smbus2's methods. Devices answer only at their addresses."""
 
@@ -128,6 +133,12 @@ class FakeBus:
             self._fail_always = None
             self._fail_next.clear()
 
+    def _log(self, w: Write) -> None:
+        """Appends to the log (under the lock), dropping the oldest half past 2 * LOG_KEEP."""
+        self.log.append(w)
+        if len(self.log) > 2 * LOG_KEEP:
+            del self.log[: len(self.log) - LOG_KEEP]
+
     def on_write(self, callback) -> None:
         """callback(Write) after every successful write, from the writer's thread."""
         self._listeners.append(callback)
@@ -138,7 +149,7 @@ class FakeBus:
             dev = self._device(i2c_addr)
             dev.write(register, value)
             w = Write(time.perf_counter(), i2c_addr, register, (value & 0xFF,))
-            self.log.append(w)
+            self._log(w)
         self._notify(w)
 
     def read_byte_data(self, i2c_addr: int, register: int) -> int:
@@ -158,7 +169,7 @@ class FakeBus:
                 dev.write(reg, b)
                 reg = dev.next_register(reg)
             w = Write(time.perf_counter(), i2c_addr, register, tuple(data))
-            self.log.append(w)
+            self._log(w)
         self._notify(w)
 
     def read_i2c_block_data(self, i2c_addr: int, register: int, length: int) -> list[int]:
