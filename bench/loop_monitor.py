@@ -11,8 +11,11 @@ at 10 Hz from this process's main thread. Everything is counted in CPU time
 - the event loop's callbacks by kind: CPU ms per frame, the longest, and how many took
   over 0.5 and 1 ms of CPU; the loop iterations over those marks;
 - with `--drives`: per drive message, the event loop's CPU and its iterations between
-  the send and the PCA9685 write (the work the drive queued behind, and its own), and
-  the CPU the other threads of this process used meanwhile (their GIL competition).
+  the send and the PCA9685 write (the work the drive queued behind, and its own), the
+  CPU the other threads of this process used meanwhile (their GIL competition), the
+  time the loop and the pilot's threads waited for a CPU (schedstat: the machine's
+  load), and what is left of the wall time: the message on its way, a thread waiting
+  for the GIL.
 
     python bench/loop_monitor.py [--camera sim|pattern] [--seconds 20] [--viewers 4] [--drives]
 """
@@ -72,6 +75,7 @@ class Monitor:
         self.callbacks: dict[str, Stat] = collections.defaultdict(Stat)
         self.parts: dict[tuple[str, str], Stat] = collections.defaultdict(Stat)
         self.iterations = Stat()
+        self.iteration_cpu: list[float] = []
         self.iteration_count = 0  # read by the pilot thread: a plain int is safe to read
 
     def label(self, handle) -> str:
@@ -110,7 +114,9 @@ class Monitor:
             try:
                 return run_once(loop)
             finally:
-                mon.iterations.add(time.thread_time() - c0)
+                cpu = time.thread_time() - c0
+                mon.iterations.add(cpu)
+                mon.iteration_cpu.append(cpu)
 
         gc_start: dict[int, float] = {}
 
@@ -216,8 +222,17 @@ async def pilot(daemon, seconds: float, mon: Monitor, threads: dict, gap: float)
     clocks = {name: thread_clock(t) for name, t in threads.items()}
     waiter: dict = {}
 
+    schedstat = {
+        n: f"/proc/self/task/{threads[n].native_id}/schedstat" for n in ("daemon", "bench main")
+    }
+
     def snap():
-        return {n: time.clock_gettime(c) for n, c in clocks.items()}, mon.iteration_count
+        times = {n: time.clock_gettime(c) for n, c in clocks.items()}
+        for n, path in schedstat.items():
+            # schedstat's second field: ns the thread waited for a CPU (a busy machine)
+            with open(path) as f:
+                times[f"{n} queued"] = int(f.read().split()[1]) / 1e9
+        return times, mon.iteration_count
 
     def on_write(w):  # runs on the daemon's loop thread, at the write
         if (
@@ -225,7 +240,7 @@ async def pilot(daemon, seconds: float, mon: Monitor, threads: dict, gap: float)
             and "fut" in waiter
             and (w.data[2] | w.data[3] << 8) == waiter["ticks"]
         ):
-            s = snap()
+            s = (w.t, *snap())
             fut = waiter["fut"]
             loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(s))
 
@@ -249,14 +264,19 @@ async def pilot(daemon, seconds: float, mon: Monitor, threads: dict, gap: float)
             before, it0 = snap()
             sent = time.perf_counter()
             await ws.send_str(json.dumps({"type": "drive", "steering": steering, "throttle": 0.0}))
-            (after, it1) = await asyncio.wait_for(fut, 2.0)
-            wall = time.perf_counter() - sent
+            written, after, it1 = await asyncio.wait_for(fut, 2.0)
+            wall = written - sent
             waiter.clear()
+            used = {f"{n}_ms": (after[n] - before[n]) * 1000 for n in after}
             out.append(
                 {
                     "wall_ms": wall * 1000,
                     "iterations": it1 - it0,
-                    **{f"{n}_ms": (after[n] - before[n]) * 1000 for n in clocks},
+                    **used,
+                    # Neither end running nor waiting for a CPU: the bytes on their way,
+                    # and a thread waiting for the GIL.
+                    "asleep_ms": wall * 1000
+                    - sum(used[f"{n}{k}_ms"] for n in schedstat for k in ("", " queued")),
                 }
             )
             await asyncio.sleep(gap)
@@ -265,11 +285,11 @@ async def pilot(daemon, seconds: float, mon: Monitor, threads: dict, gap: float)
     return out
 
 
-def report(mon: Monitor, frames: int, cpu: dict, drives: list[dict]) -> None:
+def report(mon: Monitor, frames: int, seconds: float, cpu: dict, drives: list[dict]) -> None:
     per = 1000.0 / max(1, frames)
     print(f"\n{frames} frames; CPU ms per frame by thread:")
-    for name, seconds in cpu.items():
-        print(f"  {name:<28} {seconds * per:7.3f}")
+    for name, used in cpu.items():
+        print(f"  {name:<28} {used * per:7.3f}")
     print("\nparts (CPU ms): thread, part, per frame, per call, worst call, calls")
     for (thread, name), st in sorted(mon.parts.items(), key=lambda kv: -kv[1].cpu):
         print(
@@ -289,6 +309,13 @@ def report(mon: Monitor, frames: int, cpu: dict, drives: list[dict]) -> None:
         f"\nloop iterations: {it.n} ({it.n / max(1, frames):.1f} per frame), CPU {it.cpu * per:.3f} ms"
         f" per frame, worst {1000 * it.worst:.3f} ms, >0.5 ms {it.over_05}, >1 ms {it.over_1}"
     )
+    print(
+        "  by their CPU: over, iterations, their CPU ms per second (on a quiet machine, the"
+        " chance in 1000 that a message arrives during one):"
+    )
+    for ms in (0.1, 0.2, 0.3, 0.5, 1.0):
+        long = [c for c in mon.iteration_cpu if c > ms / 1000]
+        print(f"    > {ms:3.1f} ms {len(long):7d} {1000 * sum(long) / seconds:8.3f}")
     if drives:
         print(
             f"\n{len(drives)} drives: median / p90 / p99 / max of, between send and PCA9685 write"
@@ -365,7 +392,7 @@ def main() -> None:
         loop.call_soon_threadsafe(daemon.request_stop)
         thread.join(15)
     print(f"{args.camera} camera, {args.viewers} viewers, {args.seconds:g} s")
-    report(mon, frames, cpu, drives)
+    report(mon, frames, args.seconds, cpu, drives)
     if prof:
         print("\nthe loop thread's functions (wall time, so a busy machine inflates it):")
         pstats.Stats(prof).sort_stats("tottime").print_stats(args.profile)
