@@ -51,6 +51,8 @@ from serve import TOKEN  # noqa: E402
 from rolle.config import Config  # noqa: E402
 from rolle.hw.pca9685 import channel_register  # noqa: E402
 
+LONG_ITERATION_S = 0.0003  # iterations over this are broken down by what ran in them
+
 
 class Stat:
     __slots__ = ("n", "cpu", "worst", "over_05", "over_1")
@@ -76,6 +78,8 @@ class Monitor:
         self.parts: dict[tuple[str, str], Stat] = collections.defaultdict(Stat)
         self.iterations = Stat()
         self.iteration_cpu: list[float] = []
+        self._ran: list[tuple[str, float]] = []  # this iteration's callbacks
+        self.long_iterations: collections.Counter = collections.Counter()  # what ran in them
         self.iteration_count = 0  # read by the pilot thread: a plain int is safe to read
 
     def label(self, handle) -> str:
@@ -102,7 +106,10 @@ class Monitor:
             try:
                 return handle_run(handle)
             finally:
-                mon.callbacks[mon.label(handle)].add(time.thread_time() - c0)
+                label = mon.label(handle)
+                cpu = time.thread_time() - c0
+                mon.callbacks[label].add(cpu)
+                mon._ran.append((label, cpu))
 
         def _run_once(loop):
             if threading.get_ident() != mon.loop_thread:
@@ -117,6 +124,10 @@ class Monitor:
                 cpu = time.thread_time() - c0
                 mon.iterations.add(cpu)
                 mon.iteration_cpu.append(cpu)
+                if cpu > LONG_ITERATION_S:
+                    heavy = sorted({label for label, c in mon._ran if c > 0.00002})
+                    mon.long_iterations[" + ".join(heavy)] += 1
+                mon._ran.clear()
 
         gc_start: dict[int, float] = {}
 
@@ -316,6 +327,9 @@ def report(mon: Monitor, frames: int, seconds: float, cpu: dict, drives: list[di
     for ms in (0.1, 0.2, 0.3, 0.5, 1.0):
         long = [c for c in mon.iteration_cpu if c > ms / 1000]
         print(f"    > {ms:3.1f} ms {len(long):7d} {1000 * sum(long) / seconds:8.3f}")
+    print(f"  over {LONG_ITERATION_S * 1000:g} ms, by the callbacks over 0.02 ms in them:")
+    for what, n in mon.long_iterations.most_common(8):
+        print(f"    {n:6d}  {what}")
     if drives:
         print(
             f"\n{len(drives)} drives: median / p90 / p99 / max of, between send and PCA9685 write"
