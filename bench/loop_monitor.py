@@ -31,6 +31,7 @@ import cProfile
 import functools
 import gc
 import json
+import os
 import pstats
 import statistics
 import sys
@@ -233,16 +234,17 @@ async def pilot(daemon, seconds: float, mon: Monitor, threads: dict, gap: float)
     clocks = {name: thread_clock(t) for name, t in threads.items()}
     waiter: dict = {}
 
+    # Kept open and read with pread: this runs on the loop thread at every write.
     schedstat = {
-        n: f"/proc/self/task/{threads[n].native_id}/schedstat" for n in ("daemon", "bench main")
+        n: os.open(f"/proc/self/task/{threads[n].native_id}/schedstat", os.O_RDONLY)
+        for n in ("daemon", "bench main")
     }
 
     def snap():
         times = {n: time.clock_gettime(c) for n, c in clocks.items()}
-        for n, path in schedstat.items():
+        for n, fd in schedstat.items():
             # schedstat's second field: ns the thread waited for a CPU (a busy machine)
-            with open(path) as f:
-                times[f"{n} queued"] = int(f.read().split()[1]) / 1e9
+            times[f"{n} queued"] = int(os.pread(fd, 100, 0).split()[1]) / 1e9
         return times, mon.iteration_count
 
     def on_write(w):  # runs on the daemon's loop thread, at the write
@@ -293,6 +295,8 @@ async def pilot(daemon, seconds: float, mon: Monitor, threads: dict, gap: float)
             await asyncio.sleep(gap)
         reader.cancel()
         await ws.close()
+    for fd in schedstat.values():
+        os.close(fd)
     return out
 
 
