@@ -57,8 +57,8 @@ def child(camera: str) -> None:
     latencies: dict[str, list[float]] = {}
     handle = server._handle
 
-    def timed(daemon, client, msg):
-        handle(daemon, client, msg)  # drive() writes the PCA9685 before it returns
+    async def timed(car, client, msg):
+        await handle(car, client, msg)  # drive() writes the PCA9685 before it returns
         if msg.get("type") == "drive" and "bench_t" in msg:
             latencies.setdefault(msg.get("bench_scenario", "?"), []).append(
                 (time.time() - msg["bench_t"]) * 1000.0
