@@ -254,7 +254,7 @@ def run_training(job, argv: list[str], staged: Path, progress: Path, keep, after
             stdout=err,
             stderr=err,
             start_new_session=True,
-            env=parentdeath.child_env(),
+            env=parentdeath.child_env(idle=True),  # and gives way to the car at once
         )
     job.detail["pid"] = proc.pid
     log.info("training job %s: process %d", job.id, proc.pid)

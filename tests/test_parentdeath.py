@@ -73,3 +73,14 @@ def test_a_child_whose_parent_is_already_gone_exits_at_once():
 
 def test_child_env_names_this_process():
     assert parentdeath.child_env({})[parentdeath.ENV] == str(os.getpid())
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_IDLE is Linux's")
+@pytest.mark.parametrize("idle", [True, False])
+def test_a_child_asked_to_be_idle_takes_the_idle_policy_and_others_do_not(idle):
+    code = "from rolle import parentdeath; import os; parentdeath.from_env(); "
+    code += "print(os.sched_getscheduler(0))"
+    env = parentdeath.child_env(idle=idle)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout) == (os.SCHED_IDLE if idle else os.SCHED_OTHER)

@@ -131,6 +131,10 @@ async def test_cancel_stops_the_low_priority_child_and_leaves_nothing(daemon):
     pid = live["pid"]
     if sys.platform.startswith("linux"):
         assert os.getpriority(os.PRIO_PROCESS, pid) == 19
+        # and, once started, the idle policy: it gives way to the car at once
+        while os.sched_getscheduler(pid) != os.SCHED_IDLE:
+            assert loop.time() < deadline, "the training never took SCHED_IDLE"
+            await asyncio.sleep(0.05)
     assert pid != os.getpid()
     async with daemon.session.delete(f"{daemon.url}/api/jobs/{job}", headers=daemon.headers) as r:
         assert r.status == 202
