@@ -75,6 +75,26 @@ def test_training_says_the_device_and_records_it_in_the_report(small_run, tmp_pa
     assert json.loads(out.with_name("m.report.json").read_text())["device"] == "cpu"
 
 
+@pytest.mark.skipif(
+    not torch.cuda.is_available(),
+    reason="no CUDA GPU here (this torch sees none): the GPU path runs where one is",
+)
+@pytest.mark.parametrize("outputs", ["steering", "steering,throttle"])
+def test_on_a_gpu_machine_training_runs_on_cuda_and_the_model_drives_on_the_cpu(
+    small_run, tmp_path, capsys, outputs
+):
+    out = tmp_path / "m.onnx"
+    argv = ["train", str(small_run), "--out", str(out), "--epochs", "1", "--outputs", outputs]
+    argv += ["--samples-per-epoch", "64", "--batch", "32", "--device", "cuda"]
+    assert main(argv) == 0
+    assert "training on" in capsys.readouterr().err
+    assert json.loads(out.with_name("m.report.json").read_text())["device"].startswith("cuda")
+    from rolle.pipeline.model import validate_model
+
+    model = validate_model(out)  # exported from the GPU, run by onnxruntime on the CPU
+    assert model.predicts_throttle == (outputs == "steering,throttle")
+
+
 def test_too_little_data_is_a_warning_that_says_how_much_drives(small_run, tmp_path, capsys):
     out = tmp_path / "m.onnx"
     argv = ["train", str(small_run), "--out", str(out), "--epochs", "1"]
