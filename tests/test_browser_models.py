@@ -133,9 +133,14 @@ async def test_a_model_that_predicts_throttle_shows_its_throttle_and_the_slider_
     start_daemon, browser, tmp_path
 ):
     both = tiny_model(tmp_path / "both.onnx", steering=0.0, throttle=0.2)
+    steer = tiny_model(tmp_path / "steer.onnx", steering=0.0)
     async with opened(start_daemon, browser) as (_d, _c, page, _l):
         label = page.locator("#auto-throttle-name")
-        await expect(label).to_have_text("Autonomous throttle")  # the shipped steering model
+        # the shipped model chooses its speed: the slider is its cap
+        await expect(label).to_have_text("Autonomous throttle cap")
+        await upload(page, steer)
+        await page.get_by_role("button", name="Activate steer.onnx").click()
+        await expect(label).to_have_text("Autonomous throttle", timeout=15_000)
         await expect(page.locator("#gauge-label")).to_have_text("throttle")
         await upload(page, both)
         await page.get_by_role("button", name="Activate both.onnx").click()
