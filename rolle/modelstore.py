@@ -177,11 +177,12 @@ class ModelStore:
 
     @staticmethod
     def _card(path: Path, info: dict, size: int, builtin: bool) -> dict:
-        """The card kept beside the model, else what the file itself says (`known`)."""
+        """The card kept beside the model, else what the file itself says (`known`). A
+        shipped model's own card (models/make_default.sh's training) says `shipped`."""
         card = cards.read(cards.card_path(path))
         if card is None:
             return cards.known(info, size, builtin)
-        return card | {"bytes": size}
+        return card | {"bytes": size} | ({"source": "shipped"} if builtin else {})
 
     def _validation(self, path: Path) -> dict | None:
         """What the validator reported for this very file, or None: not validated since start."""

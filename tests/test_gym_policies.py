@@ -91,11 +91,13 @@ def test_pilotnet_scores_exactly_what_rolle_eval_model_reports():
 def test_pilotnet_drives_on_camera_observations_preprocessed_as_on_the_car():
     env = rolle.gym.TrackEnv("oval", observation="camera", max_seconds=4)
     policy = rolle.gym.onnx_policy(PILOTNET, env)
-    assert policy.outputs == ("steering",)
+    assert policy.outputs == ("steering", "throttle")  # the shipped model chooses its speed
     actions = drive_with(env, policy, 100)
     steering = [float(a[0]) for a in actions]
     assert all(-1 <= s <= 1 for s in steering) and len(set(steering)) > 10
-    assert {float(a[1]) for a in actions} == {float(np.float32(0.3))}  # [autopilot] throttle
+    throttle = [float(a[1]) for a in actions]
+    assert all(0.0 <= t <= np.float32(0.3) for t in throttle)  # under [autopilot] throttle
+    assert max(throttle) == pytest.approx(0.3)
     assert env.sim.on_path and env.sim.interventions == 0
 
 
@@ -122,7 +124,23 @@ def test_a_model_that_names_steering_and_throttle_drives_both(tmp_path, split):
     obs, _ = env.reset(seed=0)
     policy = rolle.gym.onnx_policy(path, env, throttle=1.0)
     assert policy.outputs == ("steering", "throttle")
-    assert policy(obs).tolist() == pytest.approx([-0.5, 0.2])
+    # The throttle rises as the car lets it (2.0 a second, 1/32 s a frame), then holds.
+    got = [policy(obs).tolist() for _ in range(5)]
+    assert [s for s, _ in got] == pytest.approx([-0.5] * 5)
+    assert [t for _, t in got] == pytest.approx([0.0625, 0.125, 0.1875, 0.2, 0.2])
+    env.close()
+
+
+def test_a_models_throttle_rises_from_zero_again_after_each_reset(tmp_path):
+    meta = {"rolle.outputs": "steering,throttle"}
+    path = linear_model(tmp_path / "two.onnx", (3, 66, 200), [0.0, 0.9], metadata=meta)
+    env = rolle.gym.TrackEnv("oval", observation="pilotnet")
+    obs, _ = env.reset(seed=0)
+    policy = rolle.gym.onnx_policy(path, env, throttle=1.0)
+    first = [float(policy(obs)[1]) for _ in range(3)]
+    obs, _ = env.reset(seed=0)
+    again = [float(policy(obs)[1]) for _ in range(3)]
+    assert first == again == pytest.approx([0.0625, 0.125, 0.1875])
     env.close()
 
 
@@ -132,8 +150,10 @@ def test_a_models_throttle_is_clipped_to_zero_and_the_cap_as_on_the_car(tmp_path
     back = linear_model(tmp_path / "back.onnx", (3, 66, 200), [0.0, -0.4], metadata=meta)
     env = rolle.gym.TrackEnv("oval", observation="pilotnet")
     obs, _ = env.reset(seed=0)
-    assert rolle.gym.onnx_policy(fast, env)(obs)[1] == pytest.approx(0.3)  # the default cap
-    assert rolle.gym.onnx_policy(back, env, throttle=1.0)(obs)[1] == 0.0  # never reverses
+    capped = rolle.gym.onnx_policy(fast, env)
+    assert [float(capped(obs)[1]) for _ in range(6)][-1] == pytest.approx(0.3)  # the default cap
+    reverse = rolle.gym.onnx_policy(back, env, throttle=1.0)
+    assert {float(reverse(obs)[1]) for _ in range(6)} == {0.0}  # never reverses
     env.close()
 
 

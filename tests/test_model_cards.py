@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from browser_helpers import tiny_model
 from test_autopilot import upload
 
 from rolle.train.card import card_path
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 async def _listed(d) -> dict:
@@ -24,6 +27,11 @@ async def test_an_upload_without_a_card_gets_one_of_what_is_known(daemon, tmp_pa
     assert card["outputs"] == models["plain.onnx"]["outputs"]
     shipped = [m for m in models.values() if m["builtin"]]
     assert shipped and all(m["card"]["source"] == "shipped" for m in shipped)
+    # The shipped model's own card (its training in models/make_default.sh) is kept, as shipped.
+    own = json.loads((ROOT / "models" / "pilotnet.card.json").read_text())
+    listed = models["pilotnet.onnx"]["card"]
+    assert listed["val_loss"] == own["val_loss"] and listed["runs"] == own["runs"]
+    assert listed["outputs"] == ["steering", "throttle"]
 
 
 async def test_a_card_survives_a_restart_and_a_new_upload_without_one_drops_it(

@@ -49,11 +49,12 @@ async def delete(d, name):
 # -- reading an ONNX file's outputs without onnxruntime --
 
 
-def test_the_shipped_model_has_one_steering_output_and_says_when_it_was_trained():
+def test_the_shipped_model_predicts_steering_and_throttle_and_says_when_it_was_trained():
     from rolle.resources import builtin_models_dir
 
     info = file_info(builtin_models_dir() / "pilotnet.onnx")
-    assert info["outputs"] == [{"name": "steering", "type": "float32", "shape": ["N", 1]}]
+    assert info["outputs"] == [{"name": "steering_throttle", "type": "float32", "shape": ["N", 2]}]
+    assert info["metadata"]["rolle.outputs"] == "steering,throttle"
     assert info["metadata"]["rolle.created"].startswith("20")
 
 
@@ -89,7 +90,7 @@ async def test_the_listing_gives_each_model_its_date_size_outputs_and_validation
     listed = await models(daemon)
     shipped = listed["pilotnet.onnx"]
     assert shipped["builtin"] and shipped["active"] and shipped["bytes"] > 100_000
-    assert shipped["outputs"] == [{"name": "steering", "type": "float32", "shape": ["N", 1]}]
+    assert shipped["outputs"] == [{"name": "steering_throttle", "type": "float32", "shape": ["N", 2]}]
     assert shipped["created"].startswith("20") and "T" in shipped["modified"]
     # The simulator validated it before it activated it at start.
     assert shipped["validation"]["ok"] is True and shipped["validation"]["seconds"] >= 0

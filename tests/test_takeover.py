@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import csv
 import json
+import math
 
 import pytest
 from conftest import next_json
@@ -172,9 +173,11 @@ async def test_recorded_rows_say_manual_autonomous_or_takeover_and_carry_the_pre
         rows = list(csv.DictReader(f))
     assert list(rows[0]) == [
         "frame", "timestamp", "image", "steering", "throttle", "mode", "predicted",
-        "predicted_throttle",  # issue 21 appended it: empty for the shipped steering-only model
+        "predicted_throttle",  # issue 21 appended it
     ]  # fmt: skip
-    assert all(r["predicted_throttle"] == "" for r in rows)
+    # The shipped model predicts throttle too: each row with a prediction has both.
+    assert all((r["predicted_throttle"] == "") == (r["predicted"] == "") for r in rows)
+    assert all(math.isfinite(float(r["predicted_throttle"])) for r in rows if r["predicted"])
     modes = [r["mode"] for r in rows]
     assert {"manual", "autonomous", "takeover"} <= set(modes)
     # Takeover rows hold what the pilot commanded; every row the model saw has its prediction.

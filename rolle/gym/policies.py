@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
+from rolle.car.throttle import ThrottleFault, model_throttle
 from rolle.gym.env import TrackEnv
 from rolle.pipeline.model import (
     STEERING_THROTTLE,
@@ -91,8 +92,9 @@ class OnnxPolicy(_Policy):
     (default `[autopilot] throttle`, as `rolle eval` drives a model). Two columns (one
     [N, 2] output, or two [N, 1] outputs) are steering and throttle when the model's
     metadata `rolle.outputs` (or its output names) says so; the throttle is then the
-    model's, clipped to [0, `throttle`] as the car clips it. A NaN or an infinity raises
-    ModelError: it is never clipped.
+    model's under the car's one rule (rolle.car.throttle: clipped to [0, `throttle`],
+    rising at most `[autopilot] throttle_rise_per_s` from the last frame's, from 0 at
+    each reset). A NaN or an infinity raises ModelError: it is never clipped.
     """
 
     def __init__(
@@ -113,6 +115,9 @@ class OnnxPolicy(_Policy):
         if not -1.0 <= cap <= 1.0:
             raise ValueError(f"throttle {cap:g} is outside [-1, 1]")
         self.throttle = cap
+        self.rise_per_s = self.env.config.autopilot.throttle_rise_per_s
+        self.driven = 0.0  # the throttle the model last drove with, as the car keeps it
+        self._episode = -1
 
     def _check_input(self) -> tuple[str, bool]:
         inputs = self._session.get_inputs()
@@ -164,8 +169,21 @@ class OnnxPolicy(_Policy):
             if not np.isfinite(v):
                 raise ModelError(f"{self.name} answered {v} {name}, not a finite number")
         steer = float(np.clip(y[0], -1.0, 1.0))
-        thr = self.throttle if self._columns == 1 else float(np.clip(y[1], 0.0, self.throttle))
-        return np.array([steer, thr], np.float32)
+        if self._columns == 1:
+            return np.array([steer, self.throttle], np.float32)
+        if self._episode != self.env.episode:
+            self._episode, self.driven = self.env.episode, 0.0
+        try:
+            self.driven = model_throttle(
+                float(y[1]),
+                previous=self.driven,
+                dt_s=self.env.dt,
+                cap=self.throttle,
+                rise_per_s=self.rise_per_s,
+            )
+        except ThrottleFault as exc:
+            raise ModelError(f"{self.name}: {exc}") from None
+        return np.array([steer, self.driven], np.float32)
 
 
 def onnx_policy(path: str | os.PathLike, env, throttle: float | None = None) -> OnnxPolicy:
