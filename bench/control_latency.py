@@ -218,12 +218,20 @@ def main() -> None:
         action="store_true",
         help="also measure takeover drives in autonomous mode (the model running), same daemon",
     )
+    ap.add_argument(
+        "--switch-interval",
+        type=float,
+        metavar="MS",
+        help="the interpreter's GIL switch interval for this run (sys.setswitchinterval), in ms",
+    )
     ap.add_argument("--viewer-process", metavar="URL", help=argparse.SUPPRESS)
     ap.add_argument("--viewer-seconds", type=float, default=30.0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.viewer_process:
         asyncio.run(viewers(args.viewer_process, args.viewers, args.viewer_seconds))
         return
+    if args.switch_interval is not None:
+        sys.setswitchinterval(args.switch_interval / 1000.0)
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Config().replace(
@@ -248,7 +256,8 @@ def main() -> None:
         thread.join(15)
 
     print(
-        f"control latency, websocket drive -> PCA9685 write, {len(lat)} messages, {args.viewers} viewers ({args.camera} camera):"
+        f"control latency, websocket drive -> PCA9685 write, {len(lat)} messages, {args.viewers} viewers ({args.camera} camera),"
+        f" GIL switch interval {sys.getswitchinterval() * 1000:g} ms:"
     )
     print(
         f"  p50 {statistics.median(lat):.3f} ms   p99 {percentile(lat, 99):.3f} ms   max {max(lat):.3f} ms"
