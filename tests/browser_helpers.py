@@ -6,7 +6,6 @@ system Chromium, with flags that keep it off the network and quiet.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import importlib.util
 import shutil
@@ -15,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from helpers import wait_until
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -125,21 +125,8 @@ async def screenshot(page, name: str, full_page: bool = False) -> Path:
 
 
 async def eventually(check, timeout: float = 5.0, interval: float = 0.05, what: str = "condition"):
-    """Polls an async or plain callable until it returns something truthy; returns that."""
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    last = None
-    while True:
-        last = check()
-        if asyncio.iscoroutine(last):
-            last = await last
-        if last:
-            return last
-        if loop.time() > deadline:
-            raise AssertionError(
-                f"timed out after {timeout:g} s waiting for {what} (last: {last!r})"
-            )
-        await asyncio.sleep(interval)
+    """helpers.wait_until at a browser's pace: what `check` answered once it was true."""
+    return await wait_until(check, timeout, interval, what)
 
 
 def tiny_model(

@@ -1,4 +1,5 @@
 import pytest
+from helpers import TICK
 
 from rolle import hardware
 from rolle.config import Config, SteeringConfig, ThrottleConfig
@@ -6,8 +7,6 @@ from rolle.hw import pca9685 as chip
 from rolle.hw.actuators import Outputs, Steering, Throttle
 from rolle.hw.fakebus import FakeBus, pulse_us
 from rolle.hw.pca9685 import PCA9685
-
-TICK = 16_700 / 4096  # one PCA9685 step at 60 Hz, in microseconds
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ import aiohttp
 import pytest
 from browser_helpers import tiny_model
 from conftest import next_json
-from test_daemon import TICK, steer_us, throttle_us, wait_until
+from helpers import TICK, steer_us, throttle_us, wait_until
 
 
 async def upload(d, path, name=None):

@@ -16,14 +16,13 @@ from pathlib import Path
 import pexpect
 import pytest
 import smbus2
+from helpers import TICK
 
 from rolle import config, configfile
 from rolle.calibrate import Console, run_calibrate
 from rolle.errors import UserError
 from rolle.hw import pca9685 as chip
 from rolle.hw.fakebus import FakeBus, channel_writes, pulse_us
-
-TICK = 16_711.68 / 4096 + 0.01  # one PCA9685 step at 60 Hz
 
 CONFIG = textwrap.dedent(
     """\

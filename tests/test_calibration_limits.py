@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import pytest
 from conftest import next_json
+from helpers import TICK, throttle_us
 from test_calibrate import calibrate, car  # noqa: F401  (car is a fixture)
-from test_daemon import TICK, throttle_us
 
 from rolle import config
 from rolle.config import ConfigError, ThrottleConfig

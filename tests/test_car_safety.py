@@ -13,8 +13,8 @@ import signal
 import pytest
 from browser_helpers import tiny_model
 from conftest import next_json
+from helpers import TICK, steer_us, throttle_us, wait_until
 from test_autopilot import activate, upload
-from test_daemon import TICK, steer_us, throttle_us, wait_until
 
 from rolle.drive import drive_loop
 from rolle.hw.camera import Frame

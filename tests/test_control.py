@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass, field
 
 import pytest
+from helpers import TICK
 
 from rolle.car import codes
 from rolle.car.calibration import calibrated
@@ -17,7 +18,6 @@ from rolle.hw.actuators import Steering, Throttle
 from rolle.hw.fakebus import FakeBus, pulse_us
 from rolle.hw.pca9685 import PCA9685
 
-TICK = 16_700 / 4096  # one PCA9685 step at 60 Hz, in microseconds
 STEER, THROTTLE = 0, 8  # the default channels
 TIMEOUT = Config().failsafe.command_timeout_s
 

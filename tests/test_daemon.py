@@ -8,29 +8,11 @@ import signal
 import aiohttp
 import pytest
 from conftest import TOKEN, next_json
+from helpers import TICK, steer_us, throttle_us, wait_until
 
 from rolle.car import BusFault
 from rolle.daemon import Daemon, _install_signals
-from rolle.hw.fakebus import FakeBus, channel_writes, pulse_us
-
-TICK = 5.0  # microseconds: one PCA9685 step at 60 Hz is 4.1 us
-
-
-def steer_us(d):
-    return pulse_us(d.bus, d.cfg.steering.channel)
-
-
-def throttle_us(d):
-    return pulse_us(d.bus, d.cfg.throttle.channel)
-
-
-async def wait_until(predicate, timeout=3.0, step=0.005):
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    while not predicate():
-        if loop.time() > deadline:
-            raise AssertionError("condition not reached in time")
-        await asyncio.sleep(step)
+from rolle.hw.fakebus import FakeBus, channel_writes
 
 
 async def test_startup_leaves_chip_awake_at_neutral(daemon):

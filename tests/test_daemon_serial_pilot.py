@@ -4,8 +4,8 @@ import asyncio
 import contextlib
 
 import pytest
-from test_daemon import TICK, steer_us, throttle_us, wait_until
-from test_pilot_session import FAST, FakePilot, Plug, until
+from helpers import TICK, steer_us, throttle_us, wait_until
+from test_pilot_session import FAST, FakePilot, Plug
 from test_pilot_transmitter import pilot  # noqa: F401, F811  (the fixture: a RollE Pilot on a pty)
 
 from rolle.config import PilotConfig
@@ -63,13 +63,13 @@ async def test_local_pilot_drives_and_records_under_its_own_session(daemon):
         port = await plug.port()
         await fake.send(port, 2)
         await fake.send(port, 3, steering=0.5, throttle=0.3)
-        await until(lambda: daemon.car.snapshot()["throttle"] == 0.3)
+        await wait_until(lambda: daemon.car.snapshot()["throttle"] == 0.3)
         assert daemon.car.holder == "serial:/dev/ttyACM0"
         await fake.tap(port)
-        await until(lambda: daemon.car.snapshot()["recording"])
-        await until(lambda: any(s.recording for s in port.status_lines()))
+        await wait_until(lambda: daemon.car.snapshot()["recording"])
+        await wait_until(lambda: any(s.recording for s in port.status_lines()))
         await fake.tap(port)  # the press that stops it
-        await until(lambda: not daemon.car.snapshot()["recording"])
+        await wait_until(lambda: not daemon.car.snapshot()["recording"])
 
 
 async def test_unplugging_the_local_pilot_is_neutral_at_once_and_replug_resumes(daemon):
@@ -78,12 +78,12 @@ async def test_unplugging_the_local_pilot_is_neutral_at_once_and_replug_resumes(
         port = await plug.port()
         await fake.send(port, 2)
         await fake.send(port, 5, steering=0.5, throttle=0.4)
-        await until(lambda: daemon.car.snapshot()["throttle"] == 0.4)
+        await wait_until(lambda: daemon.car.snapshot()["throttle"] == 0.4)
         assert throttle_pulse(daemon) > daemon.cfg.throttle.neutral_us + 50
         loop = asyncio.get_running_loop()
         t0 = loop.time()
         plug.unplug()
-        await until(lambda: daemon.car.holder is None, timeout=1.0)
+        await wait_until(lambda: daemon.car.holder is None, timeout=1.0)
         assert loop.time() - t0 < 0.3  # at once, not after the 0.5 s command timeout
         assert throttle_pulse(daemon) == pytest.approx(daemon.cfg.throttle.neutral_us, abs=5.0)
         assert (await daemon.status())["throttle"] == 0.0
@@ -91,7 +91,7 @@ async def test_unplugging_the_local_pilot_is_neutral_at_once_and_replug_resumes(
         port = await plug.port(2)
         await fake.send(port, 2)  # centred first: the Pilot re-arms only then
         await fake.send(port, 3, throttle=0.2)
-        await until(lambda: daemon.car.snapshot()["throttle"] == 0.2)
+        await wait_until(lambda: daemon.car.snapshot()["throttle"] == 0.2)
 
 
 async def test_local_pilot_sending_garbage_is_released(daemon):
@@ -100,18 +100,18 @@ async def test_local_pilot_sending_garbage_is_released(daemon):
         port = await plug.port()
         await fake.send(port, 2)
         await fake.send(port, 2, throttle=0.5)
-        await until(lambda: daemon.car.snapshot()["throttle"] == 0.5)
+        await wait_until(lambda: daemon.car.snapshot()["throttle"] == 0.5)
         for _ in range(20):  # a loose wire: noise instead of lines
             port.pilot_writes(b"R\x13P1,0,0,5\xff00,0,0*12\n")
             await asyncio.sleep(0.02)
-        await until(lambda: daemon.car.holder is None, timeout=1.0)
+        await wait_until(lambda: daemon.car.holder is None, timeout=1.0)
         assert daemon.car.snapshot()["throttle"] == 0.0
 
 
 async def test_local_pilot_shows_when_another_pilot_holds_control(daemon):
     ws = await daemon.ws()
     await ws.send_json({"type": "heartbeat"})
-    await until(lambda: daemon.car.holder is not None)
+    await wait_until(lambda: daemon.car.holder is not None)
     page = daemon.car.holder
     plug, fake = Plug(), FakePilot()
     async with local_pilot(daemon.car, plug):
@@ -120,7 +120,9 @@ async def test_local_pilot_shows_when_another_pilot_holds_control(daemon):
             await ws.send_json({"type": "drive", "steering": 0.0, "throttle": 0.0})
             await fake.send(port, 1, throttle=0.0)
             await asyncio.sleep(0.05)
-        await until(lambda: any(s.message == "Another pilot drives" for s in port.status_lines()))
+        await wait_until(
+            lambda: any(s.message == "Another pilot drives" for s in port.status_lines())
+        )
     assert daemon.car.holder == page
     await ws.close()
 
@@ -131,10 +133,10 @@ async def test_a_long_press_on_the_local_pilot_marks_a_lap(daemon):
         port = await plug.port()
         await fake.send(port, 2)
         await fake.long_press(port)
-        await until(lambda: len(daemon.car.laps.marks) == 1)
+        await wait_until(lambda: len(daemon.car.laps.marks) == 1)
         await fake.send(port, 2)
         await fake.long_press(port)
-        await until(lambda: len(daemon.car.laps.marks) == 2)
+        await wait_until(lambda: len(daemon.car.laps.marks) == 2)
         assert daemon.car.laps.fields()["count"] == 1
 
 
@@ -143,17 +145,17 @@ async def test_the_local_pilot_takes_over_from_the_model_and_the_lcd_shows_auton
     async with local_pilot(daemon.car, plug):
         port = await plug.port()
         await fake.send(port, 3)
-        await until(lambda: daemon.car.holder == "serial:/dev/ttyACM0")
+        await wait_until(lambda: daemon.car.holder == "serial:/dev/ttyACM0")
         adapter_session = daemon.car._sessions["serial:/dev/ttyACM0"]
         adapter_session.set_mode("autonomous")
         await fake.send(port, 10)
         assert (await daemon.status())["takeover"] is False
         await fake.send(port, 10, steering=-0.8)  # steering alone takes over
-        await until(lambda: daemon.car.snapshot()["takeover"])
+        await wait_until(lambda: daemon.car.snapshot()["takeover"])
         assert daemon.car.snapshot()["interventions"] == 1
         await fake.send(port, 10)  # sticks at centre: the model has the wheel again
-        await until(lambda: not daemon.car.snapshot()["takeover"])
-        await until(lambda: any(s.autonomy is not None for s in port.status_lines()))
+        await wait_until(lambda: not daemon.car.snapshot()["takeover"])
+        await wait_until(lambda: any(s.autonomy is not None for s in port.status_lines()))
 
 
 # ---- the steering stick's switch: manual <-> autonomous, against the simulator car ----
@@ -168,21 +170,21 @@ async def test_a_stick_press_hands_the_car_to_the_model_the_sticks_take_over_and
     async with local_pilot(car, plug):
         port = await plug.port()
         await fake.send(port, 3)
-        await until(lambda: car.holder == "serial:/dev/ttyACM0")
+        await wait_until(lambda: car.holder == "serial:/dev/ttyACM0")
         await fake.press_stick(port)
-        await until(lambda: car.snapshot()["mode"] == "autonomous")
-        await until(lambda: any(s.mode == "autonomous" for s in port.status_lines()))
+        await wait_until(lambda: car.snapshot()["mode"] == "autonomous")
+        await wait_until(lambda: any(s.mode == "autonomous" for s in port.status_lines()))
         await fake.send(port, 10)  # centred: the model drives
         assert not car.snapshot()["takeover"] and car.snapshot()["interventions"] == 0
         await fake.send(port, 10, steering=-0.8)  # beyond the deadband: the sticks take over
-        await until(lambda: car.snapshot()["takeover"])
+        await wait_until(lambda: car.snapshot()["takeover"])
         assert car.snapshot()["interventions"] == 1
         await fake.send(port, 10)  # centred: the wheel goes back to the model
-        await until(lambda: not car.snapshot()["takeover"])
+        await wait_until(lambda: not car.snapshot()["takeover"])
         assert car.snapshot()["mode"] == "autonomous"
         await fake.press_stick(port)
-        await until(lambda: car.snapshot()["mode"] == "manual")
-        await until(lambda: any(s.mode == "manual" for s in port.status_lines()[-3:]))
+        await wait_until(lambda: car.snapshot()["mode"] == "manual")
+        await wait_until(lambda: any(s.mode == "manual" for s in port.status_lines()[-3:]))
         assert car.holder == "serial:/dev/ttyACM0"
     last = car.snapshot()["last_session"]
     assert last is not None and last["interventions"] == 1
@@ -196,7 +198,9 @@ async def test_a_stick_press_without_a_model_leaves_the_car_manual_and_says_why(
             port = await plug.port()
             await fake.send(port, 3)
             await fake.press_stick(port)
-            await until(lambda: any(s.message == "No model loaded" for s in port.status_lines()))
+            await wait_until(
+                lambda: any(s.message == "No model loaded" for s in port.status_lines())
+            )
             await fake.send(port, 3)
             assert d.car.snapshot()["mode"] == "manual"
 
@@ -207,6 +211,6 @@ async def test_a_stick_press_with_the_throttle_pushed_leaves_the_car_driving_man
         port = await plug.port()
         await fake.send(port, 3)
         await fake.press_stick(port, throttle=0.4)
-        await until(lambda: any(s.message == "Centre throttle" for s in port.status_lines()))
+        await wait_until(lambda: any(s.message == "Centre throttle" for s in port.status_lines()))
         await fake.send(port, 5)
         assert daemon.car.snapshot()["mode"] == "manual"

@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 import smbus2
 from conftest import running
+from helpers import TICK
 
 from rolle import cli, config, configfile
 from rolle.hw import pca9685 as chip
@@ -32,7 +33,6 @@ from rolle.hw.camera import CameraError, PiCamera
 from rolle.hw.fakebus import FakeBus, channel_writes
 
 ROOT = Path(__file__).resolve().parents[1]
-TICK = 16_666.0 / 4096 + 0.01  # one PCA9685 step at 60 Hz, in microseconds
 
 # IMX219 (camera v2) modes as picamera2 lists them: the small ones are centre crops.
 IMX219_MODES = [

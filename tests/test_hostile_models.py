@@ -26,9 +26,9 @@ import numpy as np
 import pytest
 from browser_helpers import tiny_model
 from conftest import next_json
+from helpers import TICK, steer_us, wait_until
 from hostile_models import endless_model, greedy_model
 from test_autopilot import activate, upload
-from test_daemon import TICK, steer_us, wait_until
 
 from rolle import server
 from rolle.config import AutopilotConfig, PreprocessConfig

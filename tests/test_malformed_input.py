@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 from conftest import next_json
-from test_daemon import TICK, steer_us, wait_until
+from helpers import TICK, steer_us, wait_until
 
 from rolle.car import Refused
 from rolle.server import MAX_JSON_DEPTH, _parse

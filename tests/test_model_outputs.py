@@ -15,9 +15,9 @@ import onnx
 import pytest
 from browser_helpers import tiny_model
 from conftest import next_json
+from helpers import TICK, steer_us, throttle_us, wait_until
 from onnx import TensorProto, helper
 from test_autopilot import activate, keep_alive, upload
-from test_daemon import TICK, steer_us, throttle_us, wait_until
 
 from rolle.car import codes
 from rolle.pipeline.model import (

@@ -90,7 +90,9 @@ async def test_the_listing_gives_each_model_its_date_size_outputs_and_validation
     listed = await models(daemon)
     shipped = listed["pilotnet.onnx"]
     assert shipped["builtin"] and shipped["active"] and shipped["bytes"] > 100_000
-    assert shipped["outputs"] == [{"name": "steering_throttle", "type": "float32", "shape": ["N", 2]}]
+    assert shipped["outputs"] == [
+        {"name": "steering_throttle", "type": "float32", "shape": ["N", 2]}
+    ]
     assert shipped["created"].startswith("20") and "T" in shipped["modified"]
     # The simulator validated it before it activated it at start.
     assert shipped["validation"]["ok"] is True and shipped["validation"]["seconds"] >= 0

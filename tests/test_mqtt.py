@@ -20,7 +20,7 @@ from pathlib import Path
 
 import aiomqtt
 import pytest
-from test_daemon import TICK, steer_us, throttle_us, wait_until
+from helpers import TICK, steer_us, throttle_us, wait_until
 
 from rolle import config
 from rolle.car import Refused, codes

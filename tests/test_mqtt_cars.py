@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_daemon import TICK, steer_us, throttle_us, wait_until
+from helpers import TICK, steer_us, throttle_us, wait_until
 from test_mqtt import (
     LIGHT,
     bridge_up,

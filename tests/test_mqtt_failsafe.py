@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 from conftest import TOKEN
-from test_daemon import TICK, throttle_us, wait_until
+from helpers import TICK, throttle_us, wait_until
 from test_mqtt import (
     LIGHT,
     Mosquitto,

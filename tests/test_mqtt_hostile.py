@@ -14,8 +14,8 @@ import time
 
 import aiomqtt
 import pytest
+from helpers import TICK, throttle_us, wait_until
 from netclients import RawMqtt, mqtt_packet, mqtt_publish
-from test_daemon import TICK, throttle_us, wait_until
 from test_mqtt import (
     LIGHT,
     Mosquitto,

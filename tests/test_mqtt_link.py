@@ -9,7 +9,7 @@ import ssl
 import subprocess
 
 import pytest
-from test_daemon import throttle_us, wait_until
+from helpers import throttle_us, wait_until
 from test_mqtt import (
     LIGHT,
     Mosquitto,

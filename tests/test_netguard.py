@@ -19,8 +19,8 @@ import aiohttp
 import fakecar
 import pytest
 from conftest import TOKEN, next_json
+from helpers import TICK, steer_us, wait_until
 from netclients import AttackProcess, RawWebSocket, bomb, deflated
-from test_daemon import TICK, steer_us, wait_until
 
 from rolle.netguard import Limits, NetGuard
 from rolle.server import MAX_CONTROL_BYTES

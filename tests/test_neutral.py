@@ -19,7 +19,7 @@ import aiohttp
 import fakecar
 import pytest
 from conftest import TOKEN
-from test_daemon import TICK
+from helpers import TICK
 
 from rolle import cli, hardware, service
 from rolle.config import Config

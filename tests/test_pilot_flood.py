@@ -13,7 +13,8 @@ import threading
 import time
 
 import pytest
-from test_pilot_session import FakeCar, FakePilot, Plug, TapPort, session_running, until
+from helpers import wait_until
+from test_pilot_session import FakeCar, FakePilot, Plug, TapPort, session_running
 
 from rolle.pilot.protocol import BUTTON_STOP, Info, LineReader, Reading, format_reading
 from rolle.pilot.session import INBOX_MAX, _Inbox, _key, _raw_key, _Skimmer
@@ -155,13 +156,13 @@ async def test_a_flood_of_readings_reaches_the_car_as_its_newest_reading():
         port = await plug.port()
         await pilot.send(port, 3)  # centred: armed
         await pilot.send(port, 2, throttle=0.3)
-        await until(lambda: car.drives()[-1:] == [(0.0, 0.3)])
+        await wait_until(lambda: car.drives()[-1:] == [(0.0, 0.3)])
         before = len(car.drives())
         start = put_so_far(session)
         port.pilot_writes(flood(pilot, 5000, steering=None, throttle=0.3))
         hold_until_read(session, start, 5000)
         await pilot.send(port, 2, steering=0.5, throttle=0.3)
-        await until(lambda: car.drives()[-1:] == [(0.5, 0.3)])
+        await wait_until(lambda: car.drives()[-1:] == [(0.5, 0.3)])
     drives = car.drives()[before:]
     assert len(drives) <= 5, f"{len(drives)} drives for one flood"
     assert drives[0] == (0.99, 0.3)  # the flood's newest
@@ -172,7 +173,7 @@ async def test_a_stop_press_and_an_arming_centre_inside_a_flood_are_never_droppe
     async with session_running(car, plug, silence_s=30.0) as (session, _):
         port = await plug.port()
         await pilot.send(port, 3, throttle=0.5)  # held at connect: not armed, throttle 0
-        await until(lambda: len(car.drives()) == 3)
+        await wait_until(lambda: len(car.drives()) == 3)
         assert car.drives()[-1] == (0.0, 0.0)
         start = put_so_far(session)
         port.pilot_writes(
@@ -183,7 +184,7 @@ async def test_a_stop_press_and_an_arming_centre_inside_a_flood_are_never_droppe
             + flood(pilot, 2000, throttle=0.5)  # disarmed by the stop: throttle 0
         )
         hold_until_read(session, start, 6003)
-        await until(lambda: car.drives()[-1:] == [(0.99, 0.0)])
+        await wait_until(lambda: car.drives()[-1:] == [(0.99, 0.0)])
     assert len(car.named("stop")) == 1
     throttles = [t for _, t in car.drives()[3:]]
     assert 0.5 in throttles  # armed by the one centred reading among 6,003

@@ -12,6 +12,7 @@ import contextlib
 
 import pytest
 import serial
+from helpers import wait_until
 
 from rolle.errors import UserError
 from rolle.pilot.local import short_refusal
@@ -90,7 +91,7 @@ class Plug:
         self.ports[-1].close()
 
     async def port(self, n: int = 1, timeout: float = 3.0) -> TapPort:
-        await until(lambda: len(self.ports) >= n, timeout)
+        await wait_until(lambda: len(self.ports) >= n, timeout)
         return self.ports[n - 1]
 
 
@@ -160,15 +161,6 @@ class FakeCar:
         return [c for c in self.calls if c[0] == name]
 
 
-async def until(cond, timeout: float = 3.0) -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    while not cond():
-        if loop.time() > deadline:
-            raise AssertionError("condition not met in time")
-        await asyncio.sleep(0.01)
-
-
 class FakePilot:
     """Writes readings at 50 Hz, with a sequence number and press counts, like the firmware.
 
@@ -232,7 +224,7 @@ async def test_readings_drive_the_car_one_command_each():
         port = await plug.port()
         await pilot.send(port, 3)
         await pilot.send(port, 5, steering=-0.5, throttle=0.25)
-        await until(lambda: len(car.drives()) == 8)
+        await wait_until(lambda: len(car.drives()) == 8)
     assert car.drives() == [(0.0, 0.0)] * 3 + [(-0.5, 0.25)] * 5
 
 
@@ -241,12 +233,12 @@ async def test_throttle_held_when_the_pilot_connects_does_not_drive():
     async with session_running(car, plug) as (session, _):
         port = await plug.port()
         await pilot.send(port, 3, throttle=0.9)
-        await until(lambda: len(car.drives()) == 3)
+        await wait_until(lambda: len(car.drives()) == 3)
         assert {t for _, t in car.drives()} == {0.0}
-        await until(lambda: any(s.message == "Centre throttle" for s in port.status_lines()))
+        await wait_until(lambda: any(s.message == "Centre throttle" for s in port.status_lines()))
         await pilot.send(port, 2, throttle=0.0)
         await pilot.send(port, 2, throttle=0.9)
-        await until(lambda: len(car.drives()) == 7)
+        await wait_until(lambda: len(car.drives()) == 7)
     assert car.drives()[-1] == (0.0, 0.9)
 
 
@@ -256,10 +248,10 @@ async def test_a_short_press_of_record_toggles_recording_once_per_press():
         port = await plug.port()
         await pilot.send(port, 2)
         await pilot.tap(port)
-        await until(lambda: len(car.drives()) == 9)
+        await wait_until(lambda: len(car.drives()) == 9)
         assert car.named("record") == [("record", True)]
         await pilot.tap(port)
-        await until(lambda: len(car.named("record")) == 2)
+        await wait_until(lambda: len(car.named("record")) == 2)
     assert car.named("record")[-1] == ("record", False)
     assert car.named("lap") == []
 
@@ -270,7 +262,7 @@ async def test_a_long_press_of_record_marks_a_lap_and_leaves_recording_alone():
         port = await plug.port()
         await pilot.send(port, 2)
         await pilot.long_press(port)
-        await until(lambda: len(car.drives()) == 54)
+        await wait_until(lambda: len(car.drives()) == 54)
     assert car.named("lap") == [("lap",)]
     assert car.named("record") == []
     assert "Pilot: lap marked" in said
@@ -284,8 +276,8 @@ async def test_a_v1_pilot_still_drives_toggles_on_the_press_and_gets_v1_status_l
         await pilot.send(port, 2)
         await pilot.send(port, 3, steering=0.5, throttle=0.25)
         await pilot.send(port, 30, buttons=BUTTON_RECORD)  # however long it is held
-        await until(lambda: len(car.drives()) == 35)
-        await until(lambda: Status(True, "manual", True, "") in port.status_lines())
+        await wait_until(lambda: len(car.drives()) == 35)
+        await wait_until(lambda: Status(True, "manual", True, "") in port.status_lines())
         port.written.clear()
         await asyncio.sleep(0.15)
         assert port.status_versions() == {b"RS1"}
@@ -300,10 +292,10 @@ async def test_status_lines_carry_autonomy_takeover_and_the_latch_to_a_v2_pilot(
     async with session_running(car, plug):
         port = await plug.port()
         latched = Status(True, "autonomous", False, "", latched=True, autonomy=97)
-        await until(lambda: latched in port.status_lines())
+        await wait_until(lambda: latched in port.status_lines())
         await pilot.send(port, 5, steering=-0.6)  # takes over; its throttle 0 lets go the latch
         taking_over = Status(True, "autonomous", False, "", takeover=True, autonomy=97)
-        await until(lambda: taking_over in port.status_lines())
+        await wait_until(lambda: taking_over in port.status_lines())
         assert port.status_versions() == {b"RS2"}
 
 
@@ -316,7 +308,7 @@ async def test_an_announcing_pilot_has_restarted_and_its_counts_start_again():
         port.pilot_writes(format_info("RollE Pilot 2.0 centre 512/512 lcd 27"))
         pilot.taps, pilot.laps = 0, 0  # its counters begin again
         await pilot.send(port, 3)
-        await until(lambda: len(car.drives()) == 5)
+        await wait_until(lambda: len(car.drives()) == 5)
     assert car.named("record") == car.named("lap") == []
     assert "Pilot says: RollE Pilot 2.0 centre 512/512 lcd 27" in said
 
@@ -333,7 +325,7 @@ async def test_sticks_in_autonomous_mode_take_over_and_centred_give_the_wheel_ba
         await pilot.send(port, 3, steering=-0.6)  # steering alone: at the autopilot's pace
         await pilot.send(port, 2, steering=0.2, throttle=0.5)
         await pilot.send(port, 2)
-        await until(lambda: len(car.drives()) == 9)
+        await wait_until(lambda: len(car.drives()) == 9)
     assert car.takeovers() == [False] * 2 + [True] * 5 + [False] * 2
     assert car.drives()[2:7] == [(-0.6, 0.25)] * 3 + [(0.2, 0.5)] * 2
 
@@ -344,7 +336,7 @@ async def test_sticks_in_manual_mode_are_never_a_takeover():
         port = await plug.port()
         await pilot.send(port, 2)
         await pilot.send(port, 3, steering=-0.6, throttle=0.4)
-        await until(lambda: len(car.drives()) == 5)
+        await wait_until(lambda: len(car.drives()) == 5)
     assert not any(car.takeovers())
 
 
@@ -357,13 +349,13 @@ async def test_a_press_of_the_steering_stick_switches_to_autonomous_and_the_next
         port = await plug.port()
         await pilot.send(port, 2)
         await pilot.press_stick(port)
-        await until(lambda: car.named("mode") == [("mode", "autonomous")])
+        await wait_until(lambda: car.named("mode") == [("mode", "autonomous")])
         assert car.mode == "autonomous"
         await pilot.send(port, 3, steering=-0.6)  # the sticks take over, as ever
         await pilot.press_stick(port, steering=-0.6, throttle=0.5)  # taking over, throttle on
-        await until(lambda: len(car.named("mode")) == 2)
+        await wait_until(lambda: len(car.named("mode")) == 2)
         await pilot.send(port, 2)
-        await until(lambda: len(car.drives()) == 21)
+        await wait_until(lambda: len(car.drives()) == 21)
     assert car.named("mode")[-1] == ("mode", "manual")  # handing back is never refused
     assert car.mode == "manual"
     assert True in car.takeovers()
@@ -377,11 +369,11 @@ async def test_a_stick_press_while_driving_switches_nothing_and_says_centre_thro
         port = await plug.port()
         await pilot.send(port, 2)
         await pilot.press_stick(port, throttle=0.5)
-        await until(lambda: any(s.message == "Centre throttle" for s in port.status_lines()))
+        await wait_until(lambda: any(s.message == "Centre throttle" for s in port.status_lines()))
         await pilot.send(port, 5, throttle=0.5)
         assert car.drives()[-1] == (0.0, 0.5)  # still driving, still manual
         await pilot.send(port, 2)  # centred: the refused press is not done now
-        await until(lambda: len(car.drives()) == 16)
+        await wait_until(lambda: len(car.drives()) == 16)
     assert car.named("mode") == [] and car.mode == "manual"
 
 
@@ -392,7 +384,7 @@ async def test_a_refused_switch_shows_the_cars_reason_on_the_lcd():
         port = await plug.port()
         await pilot.send(port, 2)
         await pilot.press_stick(port)
-        await until(lambda: any(s.message == "No model loaded" for s in port.status_lines()))
+        await wait_until(lambda: any(s.message == "No model loaded" for s in port.status_lines()))
     assert car.named("mode") == [("mode", "autonomous")] and car.mode == "manual"
 
 
@@ -403,7 +395,7 @@ async def test_a_pilot_with_firmware_2_0_drives_and_never_switches_the_mode():
         await pilot.send(port, 2)
         await pilot.send(port, 5, buttons=BUTTON_MODE)  # it sends no such bit; if it did
         await pilot.send(port, 3, steering=0.5)
-        await until(lambda: len(car.drives()) == 10)
+        await wait_until(lambda: len(car.drives()) == 10)
     assert car.named("mode") == []
     assert car.drives()[-1] == (0.5, 0.0)
 
@@ -417,16 +409,16 @@ async def test_a_latched_car_disarms_the_pilot_until_the_throttle_is_centred():
         port = await plug.port()
         await pilot.send(port, 2)
         await pilot.send(port, 3, throttle=0.6)
-        await until(lambda: car.drives()[-1:] == [(0.0, 0.6)])
+        await wait_until(lambda: car.drives()[-1:] == [(0.0, 0.6)])
         car.latched = True  # a failsafe, or Stop from the page
         await pilot.send(port, 4, throttle=0.6)
-        await until(lambda: len(car.drives()) == 9)
+        await wait_until(lambda: len(car.drives()) == 9)
         assert car.drives()[5:] == [(0.0, 0.0)] * 4  # no throttle although the stick is pushed
         assert not car.latched  # the first throttle-0 drive let the car's latch go
-        await until(lambda: any(s.message == "Centre throttle" for s in port.status_lines()))
+        await wait_until(lambda: any(s.message == "Centre throttle" for s in port.status_lines()))
         await pilot.send(port, 2, throttle=0.0)
         await pilot.send(port, 2, throttle=0.6)
-        await until(lambda: len(car.drives()) == 13)
+        await wait_until(lambda: len(car.drives()) == 13)
     assert car.drives()[-1] == (0.0, 0.6)
 
 
@@ -438,7 +430,7 @@ async def test_stop_button_sends_stop_once_and_holds_the_throttle():
         await pilot.send(port, 2, throttle=0.6)
         await pilot.send(port, 4, throttle=0.6, buttons=BUTTON_STOP)
         await pilot.send(port, 2, throttle=0.6)
-        await until(lambda: len(car.drives()) == 10)
+        await wait_until(lambda: len(car.drives()) == 10)
     assert car.named("stop") == [("stop",)]
     assert car.drives()[2:4] == [(0.0, 0.6)] * 2
     assert {t for _, t in car.drives()[4:]} == {0.0}
@@ -450,7 +442,7 @@ async def test_a_faulty_stick_reading_drives_nothing():
     async with session_running(car, plug):
         port = await plug.port()
         await pilot.send(port, 3, steering=0.0, faults=FAULT_STEERING)
-        await until(lambda: len(car.drives()) == 3)
+        await wait_until(lambda: len(car.drives()) == 3)
     assert car.drives() == [(0.0, 0.0)] * 3
 
 
@@ -459,7 +451,7 @@ async def test_silent_pilot_releases_the_car_before_its_command_timeout():
     async with session_running(car, plug) as (session, said):
         port = await plug.port()
         await pilot.send(port, 5, throttle=0.0)
-        await until(lambda: car.named("release"))
+        await wait_until(lambda: car.named("release"))
         # Timed on the session's own clock, from the last reading it got to the release.
         waited = car.released_at - session._last_good
         assert car.named("release") == [("release", "pilot silent")]
@@ -469,7 +461,7 @@ async def test_silent_pilot_releases_the_car_before_its_command_timeout():
         assert any("no reading for 0.25 s" in s for s in said)
         # the Pilot comes back: throttle must be centred again before it drives
         await pilot.send(port, 3, throttle=0.5)
-        await until(lambda: len(car.drives()) == 8)
+        await wait_until(lambda: len(car.drives()) == 8)
         assert car.drives()[-1] == (0.0, 0.0)
 
 
@@ -481,7 +473,7 @@ async def test_garbage_never_drives_and_is_reported():
             port.pilot_writes(b"\x00\xfe garbage at the wrong baud rate \x81\n")
             port.pilot_writes(b"RP1,1,0,900,0,0*0000\n")  # a wrong checksum
             await asyncio.sleep(0.02)
-        await until(lambda: any("no valid line" in s for s in said))
+        await wait_until(lambda: any("no valid line" in s for s in said))
     assert car.drives() == []
     assert session.lines.counts["garbled"] >= 19 and session.lines.counts["checksum"] >= 19
     assert any(s.startswith("Pilot: dropped") for s in said)
@@ -494,7 +486,7 @@ async def test_a_pilot_of_another_protocol_version_is_named():
         body = b"RP3,0,0,0,0,0,0,0"
         for _ in range(5):
             port.pilot_writes(body + b"*%04X\n" % crc16(body))
-        await until(lambda: any("protocol v3, this rolle speaks v1 and v2" in s for s in said))
+        await wait_until(lambda: any("protocol v3, this rolle speaks v1 and v2" in s for s in said))
     assert car.drives() == []
 
 
@@ -503,16 +495,16 @@ async def test_unplug_releases_at_once_and_replug_drives_again():
     async with session_running(car, plug) as (_, said):
         port = await plug.port()
         await pilot.send(port, 3)
-        await until(lambda: len(car.drives()) == 3)
+        await wait_until(lambda: len(car.drives()) == 3)
         plug.unplug()
-        await until(lambda: car.named("release"), timeout=1.0)
+        await wait_until(lambda: car.named("release"), timeout=1.0)
         assert car.named("release")[0] == ("release", "pilot unplugged")
         assert car.codes[0] == "pilot_disconnected"
-        await until(lambda: any("cannot open" in s for s in said))
+        await wait_until(lambda: any("cannot open" in s for s in said))
         plug.plugged = True
         port = await plug.port(2)
         await pilot.send(port, 3, steering=0.4)
-        await until(lambda: car.drives()[-1:] == [(0.4, 0.0)])
+        await wait_until(lambda: car.drives()[-1:] == [(0.4, 0.0)])
     assert any(s.startswith("Pilot: lost loop://") for s in said)
     assert sum("cannot open" in s for s in said) == 1  # said once, not every retry
 
@@ -523,9 +515,9 @@ async def test_status_lines_tell_the_pilot_about_the_car():
     async with session_running(car, plug):
         port = await plug.port()
         await pilot.send(port, 2)
-        await until(lambda: Status(True, "manual", True, "") in port.status_lines())
+        await wait_until(lambda: Status(True, "manual", True, "") in port.status_lines())
         car.link_up = False
-        await until(lambda: port.status_lines()[-1] == Status(False, None, True, ""))
+        await wait_until(lambda: port.status_lines()[-1] == Status(False, None, True, ""))
 
 
 async def test_a_port_name_pyserial_cannot_use_is_a_user_error():

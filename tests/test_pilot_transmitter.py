@@ -23,6 +23,7 @@ from pathlib import Path
 import aiohttp
 import pytest
 from aiohttp import web
+from helpers import TICK, wait_until
 
 from rolle import cli
 from rolle.errors import UserError
@@ -39,7 +40,6 @@ from rolle.pilot.protocol import (
 from rolle.pilot.transmitter import WebsocketCar, short_error, transmit, websocket_url
 
 FAST = {"retry_s": 0.2}
-TICK = 5.0  # microseconds: one PCA9685 step at 60 Hz is 4.1 us
 
 
 class PtyPilot:
@@ -137,13 +137,9 @@ def pilot(tmp_path):
         p.unplug()
 
 
-async def until(cond, timeout: float = 5.0, what: str = "condition") -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    while not await cond():
-        if loop.time() > deadline:
-            raise AssertionError(f"{what} not met in {timeout} s")
-        await asyncio.sleep(0.02)
+def until(cond, timeout: float = 5.0, what: str = "condition"):
+    """helpers.wait_until at this module's pace (each poll asks the daemon over HTTP)."""
+    return wait_until(cond, timeout, 0.02, what)
 
 
 @contextlib.asynccontextmanager

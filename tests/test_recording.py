@@ -19,7 +19,7 @@ import aiohttp
 import numpy as np
 import pytest
 from conftest import TOKEN, daemon_config, next_json, running
-from test_daemon import wait_until
+from helpers import wait_until
 
 from rolle.config import Config
 from rolle.pipeline import runstore

@@ -17,15 +17,13 @@ import sys
 import zipfile
 
 import pytest
-from test_daemon import steer_us, throttle_us, wait_until
+from helpers import TICK, steer_us, throttle_us, wait_until
 
 from rolle import training_jobs
 from rolle.car import codes
 from rolle.config import ConfigError, loads
 from rolle.pipeline.runstore import iter_zip
 from rolle.train.synthetic import write_road_run
-
-TICK = 5.0
 
 
 async def _put_run(d, run_id: str, data: bytes, digest: str | None = None, headers=None):

@@ -20,8 +20,8 @@ import signal
 from pathlib import Path
 
 import pytest
+from helpers import wait_until
 from test_autopilot import keep_alive
-from test_daemon import wait_until
 
 from rolle import server
 from rolle.train.synthetic import write_road_run

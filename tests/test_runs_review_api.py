@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from browser_helpers import tiny_model
 from conftest import next_json
+from helpers import wait_until
 from test_autopilot import driving_autonomously
-from test_daemon import wait_until
 
 from rolle.cli import main
 from rolle.config import Config

@@ -36,10 +36,10 @@ import numpy as np
 import pytest
 from browser_helpers import tiny_model
 from conftest import TOKEN, next_json
+from helpers import TICK, steer_us, wait_until
 from hostile_models import gated_endless_model, gated_greedy_model, gated_nan_model
 from test_autopilot import activate, upload
 from test_car_safety import gone, neutral
-from test_daemon import TICK, steer_us, wait_until
 from test_runs_review_api import finished_job, post_score
 
 from rolle.config import Config, PreprocessConfig

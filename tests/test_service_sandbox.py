@@ -23,7 +23,7 @@ import aiohttp
 import fakecar
 import pytest
 from conftest import TOKEN, next_json
-from test_daemon import TICK
+from helpers import TICK
 from test_service import args
 
 from rolle import service

@@ -9,7 +9,7 @@ import math
 
 import pytest
 from conftest import next_json
-from test_daemon import TICK, steer_us, throttle_us, wait_until
+from helpers import TICK, steer_us, throttle_us, wait_until
 
 from rolle.car.autonomy import AutonomyCounter, LapTimer, autonomy_percent
 

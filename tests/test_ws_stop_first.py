@@ -12,8 +12,8 @@ import time
 
 import pytest
 from conftest import TOKEN
+from helpers import TICK, throttle_us, wait_until
 from netclients import RawWebSocket, frame
-from test_daemon import TICK, throttle_us, wait_until
 
 from rolle.car import Refused
 from rolle.hw.fakebus import channel_writes
