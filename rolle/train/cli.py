@@ -200,7 +200,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="S",
         help="a person's recorded throttle is averaged over this many seconds before it is "
-        "learned (default 0.5; 0: as recorded; the simulator expert's is never smoothed)",
+        "learned (default 1.0; 0: as recorded; the simulator expert's is never smoothed)",
     )
     p.add_argument(
         "--no-augment",

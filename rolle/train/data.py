@@ -31,8 +31,10 @@ HIST_BINS = 21  # as rolle.pipeline.runreader.steering_histogram: a bin centred 
 # How much a takeover frame counts in the loss against a manual one. Still provisional: in the
 # DAgger measurement (docs/learning.md) weights 1, 2 and 4 all scored 100% held out, no winner.
 TAKEOVER_WEIGHT = 2.0
-# A person's throttle is smoothed over this long (measured in docs/interfaces.md, `rolle train`).
-THROTTLE_SMOOTH_S = 0.5
+# A person's throttle is averaged over this long, centred (docs/learning.md: against a keyboard
+# driver's taps, bench/throttle_smoothing.py, 1 s gives the labels nearest the speed they
+# meant, braking points included; 0.5 s and 2 s are both further off).
+THROTTLE_SMOOTH_S = 1.0
 
 
 @dataclass
