@@ -41,6 +41,7 @@ from collections.abc import Awaitable, Callable, Hashable
 from dataclasses import dataclass
 from pathlib import Path
 
+from rolle import parentdeath
 from rolle.errors import UserError
 
 log = logging.getLogger("rolle.readers")
@@ -444,20 +445,11 @@ class CpuShare:
 
 def _lowest_priority() -> None:
     """SCHED_IDLE (else nice 19); killed with the daemon, and first when memory runs out."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):
-        with contextlib.suppress(OSError):
-            os.nice(19)
+    parentdeath.idle_priority()
     with contextlib.suppress(OSError):
         with open("/proc/self/oom_score_adj", "w") as f:
             f.write("1000")
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError, AttributeError):
-            import ctypes
-
-            PR_SET_PDEATHSIG = 1  # a stopped child must not outlive a killed daemon
-            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    parentdeath.die_with_parent(os.getppid())  # a stopped child must not outlive a killed daemon
 
 
 def _limit_memory(memory_mb: int) -> None:
