@@ -32,8 +32,8 @@ HIST_BINS = 21  # as rolle.pipeline.runreader.steering_histogram: a bin centred 
 # DAgger measurement (docs/learning.md) weights 1, 2 and 4 all scored 100% held out, no winner.
 TAKEOVER_WEIGHT = 2.0
 # A person's throttle is averaged over this long, centred (docs/learning.md: against a keyboard
-# driver's taps, bench/throttle_smoothing.py, 1 s gives the labels nearest the speed they
-# meant, braking points included; 0.5 s and 2 s are both further off).
+# driver's taps, bench/throttle_smoothing.py, label MAE 0.069 at 1 s against 0.100 at 0.5 s,
+# and at the braking points 0.052 against 0.045; 2 s, 0.062, starts to blur those points).
 THROTTLE_SMOOTH_S = 1.0
 
 
