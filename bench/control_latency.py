@@ -101,26 +101,42 @@ async def viewers(url: str, n: int, seconds: float) -> None:
     print(json.dumps({"viewer_fps": fps}), flush=True)
 
 
+class SteeringWrites:
+    """The steering write a drive asks for, as a future: `expect(steering)` before the
+    drive is sent, then await what it gives. At the write, on the writer's thread, the
+    future gets `(the write's perf_counter time, *snap())`; `snap` (default: nothing)
+    takes whatever else must be read at that moment."""
+
+    def __init__(self, daemon: Daemon, loop: asyncio.AbstractEventLoop, snap=tuple) -> None:
+        self.hw, self.loop, self.snap = daemon.hw, loop, snap
+        self.register = channel_register(daemon.cfg.steering.channel)
+        self.waiter: dict = {}
+        daemon.hw.bus.on_write(self._on_write)
+
+    def _on_write(self, w) -> None:
+        if w.register != self.register or "fut" not in self.waiter:
+            return
+        if (w.data[2] | w.data[3] << 8) == self.waiter["ticks"]:
+            got, fut = (w.t, *self.snap()), self.waiter["fut"]
+            self.loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(got))
+
+    def expect(self, steering: float) -> asyncio.Future:
+        fut = self.loop.create_future()
+        ticks = self.hw.pwm.ticks_for(self.hw.steering.pulse_for(steering))
+        self.waiter.update(fut=fut, ticks=ticks)
+        return fut
+
+    def clear(self) -> None:
+        self.waiter.clear()
+
+
 async def measure_latency(
     daemon: Daemon, messages: int, takeover: bool = False, inference: list | None = None
 ) -> list[float]:
     """Manual drives; or, with `takeover`, takeover drives in autonomous mode (the model
     running on every frame and its prediction recorded, the pilot's drive steering).
     `inference` gets the telemetry's `inference_ms` of every frame meanwhile."""
-    bus = daemon.hw.bus
-    reg = channel_register(daemon.cfg.steering.channel)
-    loop = asyncio.get_running_loop()
-    waiter: dict = {}
-
-    def on_write(w):
-        if w.register == reg and "fut" in waiter:
-            fut, expect = waiter["fut"], waiter["ticks"]
-            off = w.data[2] | w.data[3] << 8
-            if off == expect:
-                t = w.t
-                loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(t))
-
-    bus.on_write(on_write)
+    writes = SteeringWrites(daemon, asyncio.get_running_loop())
     lat = []
     async with aiohttp.ClientSession() as s:
         ws = await s.ws_connect(
@@ -144,14 +160,12 @@ async def measure_latency(
         kind = {"type": "drive", "takeover": True} if takeover else {"type": "drive"}
         for i in range(messages):
             steering = -0.9 + (i % 10) * 0.2  # consecutive values differ by more than one PWM step
-            ticks = daemon.hw.pwm.ticks_for(daemon.hw.steering.pulse_for(steering))
-            fut = loop.create_future()
-            waiter.update(fut=fut, ticks=ticks)
+            fut = writes.expect(steering)
             sent = time.perf_counter()
             await ws.send_str(json.dumps({**kind, "steering": steering, "throttle": 0.0}))
-            written = await asyncio.wait_for(fut, 2.0)
+            (written,) = await asyncio.wait_for(fut, 2.0)
             lat.append((written - sent) * 1000.0)
-            waiter.clear()
+            writes.clear()
             await asyncio.sleep(0.004)
         reader.cancel()
         await ws.close()

@@ -46,11 +46,15 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from control_latency import proc_cpu_seconds, start_daemon_thread, start_viewers  # noqa: E402
+from control_latency import (  # noqa: E402
+    SteeringWrites,
+    proc_cpu_seconds,
+    start_daemon_thread,
+    start_viewers,
+)
 from serve import TOKEN  # noqa: E402
 
 from rolle.config import Config  # noqa: E402
-from rolle.hw.pca9685 import channel_register  # noqa: E402
 
 LONG_ITERATION_S = 0.0003  # iterations over this are broken down by what ran in them
 
@@ -228,11 +232,7 @@ def instrument(mon: Monitor) -> None:
 
 async def pilot(daemon, seconds: float, mon: Monitor, threads: dict, gap: float) -> list[dict]:
     """Drives `gap` seconds apart; per drive, what the daemon's threads did between send and write."""
-    bus = daemon.hw.bus
-    reg = channel_register(daemon.cfg.steering.channel)
-    loop = asyncio.get_running_loop()
     clocks = {name: thread_clock(t) for name, t in threads.items()}
-    waiter: dict = {}
 
     # Kept open and read with pread: this runs on the loop thread at every write.
     schedstat = {
@@ -247,17 +247,7 @@ async def pilot(daemon, seconds: float, mon: Monitor, threads: dict, gap: float)
             times[f"{n} queued"] = int(os.pread(fd, 100, 0).split()[1]) / 1e9
         return times, mon.iteration_count
 
-    def on_write(w):  # runs on the daemon's loop thread, at the write
-        if (
-            w.register == reg
-            and "fut" in waiter
-            and (w.data[2] | w.data[3] << 8) == waiter["ticks"]
-        ):
-            s = (w.t, *snap())
-            fut = waiter["fut"]
-            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(s))
-
-    bus.on_write(on_write)
+    writes = SteeringWrites(daemon, asyncio.get_running_loop(), snap)  # snap at the write
     out = []
     async with aiohttp.ClientSession() as s:
         ws = await s.ws_connect(
@@ -271,15 +261,13 @@ async def pilot(daemon, seconds: float, mon: Monitor, threads: dict, gap: float)
                 reader = asyncio.create_task(ws.receive())
             steering = -0.9 + (i % 10) * 0.2
             i += 1
-            ticks = daemon.hw.pwm.ticks_for(daemon.hw.steering.pulse_for(steering))
-            fut = loop.create_future()
-            waiter.update(fut=fut, ticks=ticks)
+            fut = writes.expect(steering)
             before, it0 = snap()
             sent = time.perf_counter()
             await ws.send_str(json.dumps({"type": "drive", "steering": steering, "throttle": 0.0}))
             written, after, it1 = await asyncio.wait_for(fut, 2.0)
             wall = written - sent
-            waiter.clear()
+            writes.clear()
             used = {f"{n}_ms": (after[n] - before[n]) * 1000 for n in after}
             out.append(
                 {
