@@ -118,6 +118,19 @@ async def drag_on_curves(page, start: float, end: float) -> None:
     await page.mouse.up()
 
 
+async def exclude_after_scoring(page) -> None:
+    """Excludes a stretch of a scored run; the page recomputes its score over the kept frames."""
+    await drag_on_curves(page, 0.1, 0.3)
+    await page.get_by_role("button", name="Exclude selection").click()
+    await expect(page.locator(".rv-score")).to_contain_text("recomputed", timeout=5000)
+
+
+def rolle_score(capsys, model, run_dir) -> dict:
+    """What `rolle score --model MODEL RUN` prints, as the user would run it."""
+    assert main(["score", "--model", str(model), str(run_dir)]) == 0
+    return json.loads(capsys.readouterr().out.splitlines()[0])
+
+
 async def test_opening_a_run_shows_its_first_frame_the_time_and_its_curves(start_daemon, browser):
     async with run_view(start_daemon, browser) as (_d, page):
         st = await state(page)
@@ -310,16 +323,12 @@ async def test_scoring_with_a_model_draws_its_curve_and_agrees_with_rolle_score(
         assert (await state(page))["cursor"] == str(frame)
 
         run_dir = d.daemon.data_dir / "runs" / "road"
-        assert main(["score", "--model", str(model_file), str(run_dir)]) == 0
-        cli = json.loads(capsys.readouterr().out.splitlines()[0])
+        cli = rolle_score(capsys, model_file, run_dir)
         assert f"{cli['mse']:.4f}" == f"{page_mse:.4f}"
 
         # excluding a stretch after scoring: the page recomputes over the kept frames
-        await drag_on_curves(page, 0.1, 0.3)
-        await page.get_by_role("button", name="Exclude selection").click()
-        await expect(page.locator(".rv-score")).to_contain_text("recomputed", timeout=5000)
-        assert main(["score", "--model", str(model_file), str(run_dir)]) == 0
-        cli = json.loads(capsys.readouterr().out.splitlines()[0])
+        await exclude_after_scoring(page)
+        cli = rolle_score(capsys, model_file, run_dir)
         await expect(page.locator(".rv-mse")).to_have_text(f"{cli['mse']:.4f}")
 
 
@@ -484,16 +493,12 @@ async def test_scoring_a_throttle_model_reports_its_throttle_error_as_the_job_an
         )
 
         run_dir = d.daemon.data_dir / "runs" / "road"
-        assert main(["score", "--model", str(throttle_model), str(run_dir)]) == 0
-        cli = json.loads(capsys.readouterr().out.splitlines()[0])
+        cli = rolle_score(capsys, throttle_model, run_dir)
         assert f"{cli['throttle_mae']:.4f}" == f"{result['throttle_mae']:.4f}"
 
         # excluded after scoring: the throttle error is recomputed over the kept frames too
-        await drag_on_curves(page, 0.1, 0.3)
-        await page.get_by_role("button", name="Exclude selection").click()
-        await expect(page.locator(".rv-score")).to_contain_text("recomputed", timeout=5000)
-        assert main(["score", "--model", str(throttle_model), str(run_dir)]) == 0
-        cli = json.loads(capsys.readouterr().out.splitlines()[0])
+        await exclude_after_scoring(page)
+        cli = rolle_score(capsys, throttle_model, run_dir)
         assert f"{cli['throttle_mae']:.4f}" != f"{result['throttle_mae']:.4f}"
         await expect(page.locator(".rv-throttle-mae")).to_have_text(f"{cli['throttle_mae']:.4f}")
         await expect(page.locator(".rv-throttle-mse")).to_have_text(f"{cli['throttle_mse']:.4f}")
