@@ -10,6 +10,12 @@
    process's (the model runs in a sandbox process of its own, on every frame).
 
     python bench/control_latency.py [--messages 2000] [--camera sim|pattern] [--cpu-seconds 10] [--takeover]
+    python bench/control_latency.py --sender-process --rate 10 --messages 600
+
+With `--sender-process`, the drives come from a client process of its own at `--rate`
+Hz (the method the issue measured with: nothing of the sender shares the daemon's GIL
+or its thread's turn on a core). Both processes read CLOCK_MONOTONIC (perf_counter),
+so a send in one and a write in the other are on one clock.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import argparse
 import asyncio
 import json
 import os
+import random
 import statistics
 import subprocess
 import sys
@@ -172,6 +179,56 @@ async def measure_latency(
     return lat
 
 
+async def send_drives(url: str, messages: int, rate: float) -> None:
+    """The sender process: `messages` manual drives at `rate` Hz; print one JSON line of
+    [perf_counter at send, steering] pairs."""
+    sent = []
+    async with aiohttp.ClientSession() as s:
+        ws = await s.ws_connect(f"{url}/ws", headers={"Authorization": f"Bearer {TOKEN}"})
+        reader = asyncio.create_task(ws.receive())  # keep the socket read; nothing to check
+        # Intervals drawn from 0.5 to 1.5 periods: at exactly 10 Hz against the camera's
+        # 32 fps, the drives would fall on only 5 phases of the frame cycle, chosen by
+        # the start, and one run would differ from the next by whichever they were.
+        rng = random.Random(1)
+        at = time.perf_counter() + 0.5
+        for i in range(messages):
+            steering = round(-0.9 + (i % 10) * 0.2, 3)
+            at += rng.uniform(0.5, 1.5) / rate
+            await asyncio.sleep(max(0.0, at - time.perf_counter()))
+            sent.append((time.perf_counter(), steering))
+            await ws.send_str(json.dumps({"type": "drive", "steering": steering, "throttle": 0.0}))
+        await asyncio.sleep(0.2)
+        reader.cancel()
+        await ws.close()
+    print(json.dumps(sent), flush=True)
+
+
+def measure_latency_from_process(daemon: Daemon, messages: int, rate: float) -> list[float]:
+    """Drives from a sender process (`send_drives`); each one's latency is its send to
+    the first write of its steering pulse after it, before the next send."""
+    register = channel_register(daemon.cfg.steering.channel)
+    writes: list[tuple[float, int]] = []
+    daemon.hw.bus.on_write(
+        lambda w: w.register == register and writes.append((w.t, w.data[2] | w.data[3] << 8))
+    )
+    url = f"http://127.0.0.1:{daemon.port}"
+    out = subprocess.run(
+        [sys.executable, str(Path(__file__).resolve()), "--sender-process", url,
+         "--messages", str(messages), "--rate", str(rate)],
+        stdout=subprocess.PIPE, text=True, check=True, timeout=messages / rate + 60,
+    ).stdout  # fmt: skip
+    sent = json.loads(out.strip().splitlines()[-1])
+    lat = []
+    for i, (t, steering) in enumerate(sent):
+        ticks = daemon.hw.pwm.ticks_for(daemon.hw.steering.pulse_for(steering))
+        until = sent[i + 1][0] if i + 1 < len(sent) else float("inf")
+        hit = next((w for w, k in writes if t <= w < until and k == ticks), None)
+        if hit is None:
+            raise SystemExit(f"drive {i} (steering {steering}) was never written")
+        lat.append((hit - t) * 1000.0)
+    return lat
+
+
 def proc_cpu_seconds(pid: int, children: bool = True) -> float:
     """The CPU time of a process and, with `children`, of its live child processes (the
     daemon's model runs in one: its inference is the daemon's work)."""
@@ -238,11 +295,29 @@ def main() -> None:
         metavar="MS",
         help="the interpreter's GIL switch interval for this run (sys.setswitchinterval), in ms",
     )
+    ap.add_argument(
+        "--sender-process",
+        nargs="?",
+        const=True,
+        metavar="URL",
+        help="send the drives from a client process of its own, at --rate Hz",
+    )
+    ap.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="the daemon's loop thread at normal priority ([hw] realtime = false; A/B against rolle/realtime.py)",
+    )
+    ap.add_argument(
+        "--rate", type=float, default=10.0, help="drives per second with --sender-process"
+    )
     ap.add_argument("--viewer-process", metavar="URL", help=argparse.SUPPRESS)
     ap.add_argument("--viewer-seconds", type=float, default=30.0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.viewer_process:
         asyncio.run(viewers(args.viewer_process, args.viewers, args.viewer_seconds))
+        return
+    if isinstance(args.sender_process, str):
+        asyncio.run(send_drives(args.sender_process, args.messages, args.rate))
         return
     if args.switch_interval is not None:
         sys.setswitchinterval(args.switch_interval / 1000.0)
@@ -252,12 +327,18 @@ def main() -> None:
             server={"host": "127.0.0.1", "port": 0, "token": TOKEN},
             record={"data_dir": tmp},
             camera={"source": args.camera, "fps": 32.0},
+            hw={"realtime": not args.no_realtime},
         )
         daemon, loop, thread = start_daemon_thread(cfg)
+        loop_policy = "SCHED_FIFO" if daemon.realtime else "normal"
         url = f"http://127.0.0.1:{daemon.port}"
-        est = args.messages * 0.006 * (2 if args.takeover else 1) + 8
+        per = 1.0 / args.rate + 0.01 if args.sender_process else 0.006
+        est = args.messages * per * (2 if args.takeover else 1) + 8
         view = start_viewers(url, args.viewers, est)
-        lat = asyncio.run(measure_latency(daemon, args.messages))
+        if args.sender_process:
+            lat = measure_latency_from_process(daemon, args.messages, args.rate)
+        else:
+            lat = asyncio.run(measure_latency(daemon, args.messages))
         inference: list[float] = []
         lat_takeover = (
             asyncio.run(measure_latency(daemon, args.messages, takeover=True, inference=inference))
@@ -270,7 +351,10 @@ def main() -> None:
         thread.join(15)
 
     print(
-        f"control latency, websocket drive -> PCA9685 write, {len(lat)} messages, {args.viewers} viewers ({args.camera} camera),"
+        f"control latency, websocket drive -> PCA9685 write, {len(lat)} messages"
+        + (f" at {args.rate:g} Hz from a sender process" if args.sender_process else "")
+        + f", {args.viewers} viewers ({args.camera} camera),"
+        f" loop thread {loop_policy},"
         f" GIL switch interval {sys.getswitchinterval() * 1000:g} ms:"
     )
     print(

@@ -1,7 +1,7 @@
 """A training job from the page against `rolle train` on the same data; prints medians.
 
     python bench/train_job.py [--rounds 3] [--samples 3200] [--frames 400] [--latency-rounds 3]
-        [--messages 1000] [--skip-throughput]
+        [--messages 1000] [--skip-throughput] [--sender-process]
 
 A and B interleaved, `--rounds` times each, on the same synthetic runs and recipe
 (1 epoch of `--samples` augmented samples, batch 64, no evaluation):
@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from control_latency import TOKEN as LATENCY_TOKEN  # noqa: E402
 from control_latency import (  # noqa: E402
     measure_latency,
+    measure_latency_from_process,
     percentile,
     start_daemon_thread,
     start_viewers,
@@ -128,7 +129,9 @@ async def main_async(args) -> int:
     return 0
 
 
-def latency_round(daemon, url: str, messages: int, run_ids: list[str] | None) -> dict:
+def latency_round(
+    daemon, url: str, messages: int, run_ids: list[str] | None, sender_process: bool = False
+) -> dict:
     """Control latency with 4 viewers; with `run_ids`, while a training job on them runs
     (started first, measured once it trains, cancelled after)."""
     import aiohttp
@@ -149,10 +152,13 @@ def latency_round(daemon, url: str, messages: int, run_ids: list[str] | None) ->
             if time.monotonic() > deadline:
                 raise SystemExit("the training job did not start training within 120 s")
             time.sleep(0.3)
-    est = messages * 0.006 + 6
+    est = messages * (0.11 if sender_process else 0.006) + 6
     view = start_viewers(url, 4, est)
     try:
-        lat = asyncio.run(measure_latency(daemon, messages))
+        if sender_process:
+            lat = measure_latency_from_process(daemon, messages, 10.0)
+        else:
+            lat = asyncio.run(measure_latency(daemon, messages))
     finally:
         view.communicate(timeout=est + 30)
         if job:
@@ -181,8 +187,9 @@ def latency_phase(args) -> dict:
         idle, training = [], []
         try:
             for i in range(args.latency_rounds):
-                idle.append(latency_round(daemon, url, args.messages, None))
-                training.append(latency_round(daemon, url, args.messages, ids))
+                sp = args.sender_process
+                idle.append(latency_round(daemon, url, args.messages, None, sp))
+                training.append(latency_round(daemon, url, args.messages, ids, sp))
                 print(
                     f"latency round {i + 1}: p99 {idle[-1]['p99_ms']:.2f} ms without a job, "
                     f"{training[-1]['p99_ms']:.2f} ms while one trains",
@@ -216,6 +223,11 @@ def main() -> int:
     ap.add_argument("--peak-gflops", type=float, default=190.0, help="the CPU's FP32 peak")
     ap.add_argument("--messages", type=int, default=1000, help="drives per latency round")
     ap.add_argument("--latency-rounds", type=int, default=3, help="0: no latency phase")
+    ap.add_argument(
+        "--sender-process",
+        action="store_true",
+        help="the drives from a client process of their own at 10 Hz (bench/control_latency.py's)",
+    )
     ap.add_argument("--skip-throughput", action="store_true", help="the latency phase only")
     args = ap.parse_args()
     started = time.monotonic()

@@ -49,6 +49,9 @@ class HwConfig:
     # What `rolle neutral` (the unit's ExecStopPost) leaves on the pins once the daemon is gone:
     # "neutral" pulses (the PCA9685 keeps them while powered), or "no_pulse" (chip asleep).
     stopped_output: str = "neutral"
+    # The event loop's thread (every drive's way to the PCA9685) at SCHED_FIFO priority 1
+    # where the system allows it (root, CAP_SYS_NICE, RLIMIT_RTPRIO): rolle/realtime.py.
+    realtime: bool = True
 
     def validate(self) -> None:
         _choice("hw.backend", self.backend, ("sim", "pi"))

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import cv2
 
-from rolle import accesstoken, configsearch
+from rolle import accesstoken, configsearch, realtime
 from rolle import config as config_mod
 from rolle.car import BusFault, Car
 from rolle.car.runs import Runs
@@ -61,6 +61,7 @@ class Daemon:
         self.cfg = cfg
         self.hw = hw
         self.sim = hw.sim
+        self.realtime = False  # whether the loop's thread runs at SCHED_FIFO (rolle/realtime.py)
         self.token = token or cfg.server.token or secrets.token_urlsafe(16)
         self.data_dir = Path(data_dir) if data_dir else cfg.record.resolved_data_dir()
         config_file = Path(config_path) if config_path else None
@@ -189,7 +190,19 @@ class Daemon:
             await self.car.use_model(shipped)
 
     async def run(self, started: asyncio.Future | None = None) -> int:
-        """Runs until request_stop() (exit 0) or a fault (raises). Neutral is always written last."""
+        """Runs until request_stop() (exit 0) or a fault (raises). Neutral is always written last.
+        The loop's thread runs at a real-time priority meanwhile, where that is allowed
+        (`[hw] realtime`), and gets its own policy back at the end."""
+        saved = realtime.take() if self.cfg.hw.realtime else None
+        self.realtime = saved is not None
+        log.info("control loop: %s", "SCHED_FIFO priority 1" if saved else "normal priority")
+        try:
+            return await self._run(started)
+        finally:
+            realtime.give_back(saved)
+            self.realtime = False
+
+    async def _run(self, started: asyncio.Future | None) -> int:
         loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
         car = self.car

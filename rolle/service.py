@@ -61,6 +61,9 @@ KillSignal=SIGTERM
 TimeoutStopSec=10
 # systemd's default of 1024 open files is too few for a car under a connection flood.
 LimitNOFILE={nofile}
+# The control loop's thread may take SCHED_FIFO priority 1, and no higher (rolle/realtime.py):
+# a drive then reaches the PCA9685 as soon as it arrives, whatever else keeps the cores busy.
+LimitRTPRIO=1
 
 # The sandbox (systemd-analyze security rolle.service). The daemon serves the network and
 # loads models from it: if it is ever subverted, it can reach only what a car needs.
@@ -76,7 +79,8 @@ NoNewPrivileges=yes
 CapabilityBoundingSet=
 RestrictSUIDSGID=yes
 LockPersonality=yes
-RestrictRealtime=yes
+# Real-time scheduling stays allowed for the one priority LimitRTPRIO grants (see above).
+RestrictRealtime=no
 RestrictNamespaces=yes
 # Devices: the PCA9685's I2C bus, the cameras (V4L2, libcamera's media nodes and DMA heaps,
 # the Pi's VideoCore), a Pilot on USB serial; nothing else but /dev/null and the like.
