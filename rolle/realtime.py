@@ -4,9 +4,10 @@ A `drive` reaches the PCA9685 on the event loop's thread. Under Linux's fair sch
 that thread waits its turn whenever every core is busy: in the simulator the renderer,
 the model's process and the viewers' encoder all wake at each frame, and a drive that
 arrives then waited up to a whole slice of theirs. That was the tail of the control
-latency: p99 1.9-2.7 ms against 1.0 ms with the loop at SCHED_FIFO (bench/control_latency.py
---sender-process, the README's row). A real-time thread runs as soon as it wakes, ahead of
-every normal one, as robotics stacks run their control loops (openpilot's controls).
+latency: p99 1.9-2.7 ms, against 0.75-1.0 ms with the loop at SCHED_FIFO
+(bench/control_latency.py --sender-process, the README's row). A real-time thread runs as
+soon as it wakes, ahead of every normal one, as robotics stacks run their control loops
+(openpilot's controls).
 
 Only the loop's thread takes it, at the lowest real-time priority (1), with
 SCHED_RESET_ON_FORK: the threads and processes it starts afterwards (the camera's, the
