@@ -161,6 +161,9 @@ async def test_a_flood_of_readings_reaches_the_car_as_its_newest_reading():
         start = put_so_far(session)
         port.pilot_writes(flood(pilot, 5000, steering=None, throttle=0.3))
         hold_until_read(session, start, 5000)
+        # The loop takes the flood before the next reading: sent at once, a reading the
+        # reader thread puts in beside the flood's newest would rightly supersede it.
+        await wait_until(lambda: len(car.drives()) > before)
         await pilot.send(port, 2, steering=0.5, throttle=0.3)
         await wait_until(lambda: car.drives()[-1:] == [(0.5, 0.3)])
     drives = car.drives()[before:]
