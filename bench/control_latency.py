@@ -108,6 +108,16 @@ async def viewers(url: str, n: int, seconds: float) -> None:
     print(json.dumps({"viewer_fps": fps}), flush=True)
 
 
+def steering_ticks(daemon: Daemon, steering: float) -> int:
+    """The PCA9685 OFF count a drive's steering gives."""
+    return daemon.hw.pwm.ticks_for(daemon.hw.steering.pulse_for(steering))
+
+
+def off_ticks(w) -> int:
+    """The OFF count a write of a channel's four registers sets."""
+    return w.data[2] | w.data[3] << 8
+
+
 class SteeringWrites:
     """The steering write a drive asks for, as a future: `expect(steering)` before the
     drive is sent, then await what it gives. At the write, on the writer's thread, the
@@ -115,7 +125,7 @@ class SteeringWrites:
     takes whatever else must be read at that moment."""
 
     def __init__(self, daemon: Daemon, loop: asyncio.AbstractEventLoop, snap=tuple) -> None:
-        self.hw, self.loop, self.snap = daemon.hw, loop, snap
+        self.daemon, self.loop, self.snap = daemon, loop, snap
         self.register = channel_register(daemon.cfg.steering.channel)
         self.waiter: dict = {}
         daemon.hw.bus.on_write(self._on_write)
@@ -123,14 +133,13 @@ class SteeringWrites:
     def _on_write(self, w) -> None:
         if w.register != self.register or "fut" not in self.waiter:
             return
-        if (w.data[2] | w.data[3] << 8) == self.waiter["ticks"]:
+        if off_ticks(w) == self.waiter["ticks"]:
             got, fut = (w.t, *self.snap()), self.waiter["fut"]
             self.loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(got))
 
     def expect(self, steering: float) -> asyncio.Future:
         fut = self.loop.create_future()
-        ticks = self.hw.pwm.ticks_for(self.hw.steering.pulse_for(steering))
-        self.waiter.update(fut=fut, ticks=ticks)
+        self.waiter.update(fut=fut, ticks=steering_ticks(self.daemon, steering))
         return fut
 
     def clear(self) -> None:
@@ -208,19 +217,17 @@ def measure_latency_from_process(daemon: Daemon, messages: int, rate: float) -> 
     the first write of its steering pulse after it, before the next send."""
     register = channel_register(daemon.cfg.steering.channel)
     writes: list[tuple[float, int]] = []
-    daemon.hw.bus.on_write(
-        lambda w: w.register == register and writes.append((w.t, w.data[2] | w.data[3] << 8))
-    )
+    daemon.hw.bus.on_write(lambda w: w.register == register and writes.append((w.t, off_ticks(w))))
     url = f"http://127.0.0.1:{daemon.port}"
     out = subprocess.run(
-        [sys.executable, str(Path(__file__).resolve()), "--sender-process", url,
+        [sys.executable, str(Path(__file__).resolve()), "--sender-url", url,
          "--messages", str(messages), "--rate", str(rate)],
         stdout=subprocess.PIPE, text=True, check=True, timeout=messages / rate + 60,
     ).stdout  # fmt: skip
     sent = json.loads(out.strip().splitlines()[-1])
     lat = []
     for i, (t, steering) in enumerate(sent):
-        ticks = daemon.hw.pwm.ticks_for(daemon.hw.steering.pulse_for(steering))
+        ticks = steering_ticks(daemon, steering)
         until = sent[i + 1][0] if i + 1 < len(sent) else float("inf")
         hit = next((w for w, k in writes if t <= w < until and k == ticks), None)
         if hit is None:
@@ -297,9 +304,7 @@ def main() -> None:
     )
     ap.add_argument(
         "--sender-process",
-        nargs="?",
-        const=True,
-        metavar="URL",
+        action="store_true",
         help="send the drives from a client process of its own, at --rate Hz",
     )
     ap.add_argument(
@@ -310,14 +315,15 @@ def main() -> None:
     ap.add_argument(
         "--rate", type=float, default=10.0, help="drives per second with --sender-process"
     )
+    ap.add_argument("--sender-url", metavar="URL", help=argparse.SUPPRESS)
     ap.add_argument("--viewer-process", metavar="URL", help=argparse.SUPPRESS)
     ap.add_argument("--viewer-seconds", type=float, default=30.0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.viewer_process:
         asyncio.run(viewers(args.viewer_process, args.viewers, args.viewer_seconds))
         return
-    if isinstance(args.sender_process, str):
-        asyncio.run(send_drives(args.sender_process, args.messages, args.rate))
+    if args.sender_url:
+        asyncio.run(send_drives(args.sender_url, args.messages, args.rate))
         return
     if args.switch_interval is not None:
         sys.setswitchinterval(args.switch_interval / 1000.0)
