@@ -213,7 +213,7 @@ class ServerConfig:
     port: int = 8080
     token: str = ""  # empty: generated at start and printed
     jpeg_quality: int = 80
-    # Run logs and run details are read in a child process at the lowest CPU priority,
+    # Run logs and run details are read in a child process at a background priority,
     # paused while the car drives autonomously (rolle/readers.py): its results kept in
     # this many MB, its memory limit, and the share of one core it may use.
     log_cache_mb: float = 32.0

@@ -1,7 +1,8 @@
 """Background jobs (scoring a run) in a worker thread, with progress, one at a time.
 
-A job never runs on the event loop. Its thread runs at the lowest CPU priority
-(nice 19; on Linux niceness is per thread), so a person driving keeps the control
+A job never runs on the event loop. Its thread runs at the priority of background work
+(on Linux niceness is per thread): nice 10 while the control loop is real-time, else the
+lowest, nice 19 (rolle.realtime.background_nice), so a person driving keeps the control
 latency they had. Between steps a job calls `gate()`, which waits for as long as
 `may_run()` says no (the car is driving autonomously: nothing may slow the model's
 frame loop) and raises `Cancelled` once the runner closes. The web server polls
@@ -20,11 +21,11 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from rolle import realtime
 from rolle.errors import UserError
 
 log = logging.getLogger("rolle.jobs")
 
-LOWEST_PRIORITY = 19
 KEEP = 8  # finished jobs remembered, newest first out last
 PAUSE_POLL_S = 0.1
 
@@ -87,9 +88,9 @@ class Job:
 
 
 class Jobs:
-    def __init__(self, keep: int = KEEP, nice: int = LOWEST_PRIORITY) -> None:
+    def __init__(self, keep: int = KEEP, nice: int | None = None) -> None:
         self.keep = keep
-        self.nice = nice
+        self.nice = nice  # None: realtime.background_nice() as each job starts
         self._jobs: OrderedDict[str, Job] = OrderedDict()
         self._lock = threading.Lock()
         self._threads: list[threading.Thread] = []
@@ -151,7 +152,7 @@ class Jobs:
         return job.as_dict()
 
     def _run(self, job: Job, work: Callable[[Job], dict]) -> None:
-        _lower_priority(self.nice)
+        _lower_priority(realtime.background_nice() if self.nice is None else self.nice)
         try:
             job.gate()
             result = work(job)

@@ -27,11 +27,11 @@ import threading
 from datetime import UTC, datetime
 from pathlib import Path
 
+from rolle import realtime
 from rolle.car import codes
 from rolle.car.codes import Refused
 from rolle.config import AutopilotConfig, Config, PreprocessConfig
 from rolle.errors import UserError
-from rolle.jobs import LOWEST_PRIORITY
 from rolle.pipeline.model import check_file
 from rolle.pipeline.onnxinfo import file_info
 from rolle.resources import DEFAULT_MODEL, builtin_models_dir
@@ -305,8 +305,9 @@ class ModelStore:
 
     def scorer(self, path: str | os.PathLike, stopping=lambda: False) -> ScoringModel:
         """A sandbox process for a scoring job (blocking: call it from the job's thread),
-        at the lowest CPU priority; use it as a context manager."""
-        limits = dataclasses.replace(self.sandbox, threads=1, nice=LOWEST_PRIORITY)
+        at the priority of background work (rolle.realtime.background_nice); use it as a
+        context manager."""
+        limits = dataclasses.replace(self.sandbox, threads=1, nice=realtime.background_nice())
         return ScoringModel(path, limits, stopping=stopping)
 
     # -- uploads --

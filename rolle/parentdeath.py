@@ -7,11 +7,11 @@ that, so on Linux each child asks the kernel for SIGKILL when its parent dies
 
 A child started as a command (`python -m rolle train`) learns its parent's pid from
 $ROLLE_PARENT_PID, set by `child_env`, and calls `die_with_parent` first thing. With
-`child_env(idle=True)` ($ROLLE_CHILD_IDLE=1) it also takes Linux's SCHED_IDLE policy
-before it starts any thread, as the run-log reader does: below nice 19, it runs only on a
-core nobody else wants. (On the 2-core development machine the control latency's p99
-while a training job ran was about 5 ms with either; what is left there is the cores'
-shared caches and memory, which no policy changes: bench/train_job.py.)
+`child_env(background=True)` ($ROLLE_CHILD_NICE) it also takes the priority of work that
+must give way to the car, before it starts any thread: `rolle.realtime.background_nice()`,
+decided by the parent when it starts the child. That is nice 10 while the daemon's control
+loop runs at SCHED_FIFO, and SCHED_IDLE (below nice 19: it runs only on a core nobody
+else wants) where it does not (`background_priority`).
 """
 
 from __future__ import annotations
@@ -21,32 +21,38 @@ import signal
 import sys
 from collections.abc import Mapping
 
+from rolle import realtime
+
 ENV = "ROLLE_PARENT_PID"
-IDLE_ENV = "ROLLE_CHILD_IDLE"
+NICE_ENV = "ROLLE_CHILD_NICE"
 PR_SET_PDEATHSIG = 1
 
 
-def child_env(environ: Mapping[str, str] = os.environ, idle: bool = False) -> dict[str, str]:
-    """The environment for a child that is to die with this process (and, with `idle`,
-    to run at the idle scheduling policy)."""
+def child_env(environ: Mapping[str, str] = os.environ, background: bool = False) -> dict[str, str]:
+    """The environment for a child that is to die with this process (and, with
+    `background`, to run at the priority of background work: `background_priority`)."""
     env = {**environ, ENV: str(os.getpid())}
-    if idle:
-        env[IDLE_ENV] = "1"
+    if background:
+        env[NICE_ENV] = str(realtime.background_nice())
     else:
-        env.pop(IDLE_ENV, None)
+        env.pop(NICE_ENV, None)
     return env
 
 
-def idle_priority() -> None:
-    """SCHED_IDLE for this process and the threads it starts from now on (Linux; nice 19
-    elsewhere, or where the policy is refused)."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):
+def background_priority(nice: int) -> None:
+    """This process, and the threads it starts from now on, at `nice` or lower priority:
+    at realtime.LOWEST_NICE, Linux's SCHED_IDLE (nice 19 elsewhere, or where the policy
+    is refused). A priority already lower is kept."""
+    if nice >= realtime.LOWEST_NICE:
         try:
-            os.nice(19 - os.nice(0))
-        except OSError:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            return
+        except (AttributeError, OSError):
             pass
+    try:
+        os.nice(max(0, min(nice, realtime.LOWEST_NICE) - os.nice(0)))
+    except OSError:
+        pass
 
 
 def die_with_parent(parent: int) -> None:
@@ -64,9 +70,10 @@ def die_with_parent(parent: int) -> None:
 
 def from_env(environ: Mapping[str, str] = os.environ) -> None:
     """`die_with_parent` for the parent $ROLLE_PARENT_PID names, if it names one; and
-    `idle_priority` when $ROLLE_CHILD_IDLE asks for it."""
+    `background_priority` at the niceness $ROLLE_CHILD_NICE names, if it names one."""
     value = environ.get(ENV, "").strip()
     if value.isdigit():
         die_with_parent(int(value))
-    if environ.get(IDLE_ENV) == "1":
-        idle_priority()
+    nice = environ.get(NICE_ENV, "").strip()
+    if nice.isdigit():
+        background_priority(int(nice))

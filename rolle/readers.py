@@ -6,7 +6,9 @@ long run, and clients may ask again and again. In the daemon's process that work
 hold the interpreter's lock against the drive loop. So it runs here instead:
 
 - in one child process (`python -m rolle.readers`), one request at a time, at the
-  lowest CPU priority there is (SCHED_IDLE: it runs only on a core nobody else wants),
+  priority of background work (rolle.realtime.background_nice: nice 10 while the control
+  loop is real-time, else the lowest there is, SCHED_IDLE, which runs only on a core
+  nobody else wants),
   with its own memory limit (RLIMIT_AS), and within a CPU budget: between slices of
   work it sleeps as long as it takes to use at most `cpu_share` of one core over time
   (after a rest, BURST_S of CPU at once: one run opens at full speed, a stream of them
@@ -41,7 +43,7 @@ from collections.abc import Awaitable, Callable, Hashable
 from dataclasses import dataclass
 from pathlib import Path
 
-from rolle import parentdeath
+from rolle import parentdeath, realtime
 from rolle.errors import UserError
 
 log = logging.getLogger("rolle.readers")
@@ -397,6 +399,7 @@ def child_command(limits: ReaderLimits) -> tuple[list[str], dict[str, str]]:
     argv = [sys.executable, "-m", "rolle.readers", str(int(limits.memory_mb))]
     argv += [repr(float(limits.cpu_share)), repr(float(limits.burst_s))]
     env = {k: v for k, v in os.environ.items() if not k.startswith(("NOTIFY_", "WATCHDOG_"))}
+    env[parentdeath.NICE_ENV] = str(realtime.background_nice())  # decided now, by the daemon
     package_root = str(Path(__file__).resolve().parents[1])  # rolle importable from a checkout
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [package_root, env.get("PYTHONPATH")]))
     env["MALLOC_ARENA_MAX"] = "2"
@@ -443,9 +446,11 @@ class CpuShare:
             self.cpu_mark, self.wall_mark = self.clock(), self.wall()
 
 
-def _lowest_priority() -> None:
-    """SCHED_IDLE (else nice 19); killed with the daemon, and first when memory runs out."""
-    parentdeath.idle_priority()
+def _background_priority() -> None:
+    """The daemon's background priority (SCHED_IDLE where it sent none); killed with the
+    daemon, and first when memory runs out."""
+    nice = os.environ.get(parentdeath.NICE_ENV, "").strip()
+    parentdeath.background_priority(int(nice) if nice.isdigit() else realtime.LOWEST_NICE)
     with contextlib.suppress(OSError):
         with open("/proc/self/oom_score_adj", "w") as f:
             f.write("1000")
@@ -504,7 +509,7 @@ def _read_exactly(f, n: int) -> bytes | None:
 
 
 def child_main(memory_mb: int, cpu_share: float, burst_s: float) -> int:
-    _lowest_priority()
+    _background_priority()
     parent = os.getppid()
     # The protocol has fd 1 to itself; anything printed goes to stderr (the daemon's log).
     out = os.fdopen(os.dup(1), "wb")

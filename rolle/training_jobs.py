@@ -1,8 +1,9 @@
-"""Training jobs: `rolle train` in a child process at the lowest CPU priority, watched.
+"""Training jobs: `rolle train` in a child process at a background priority, watched.
 
 A training job never runs in the daemon's process, let alone on its event loop. The job
-runner's low-priority thread (rolle.jobs, nice 19) starts `python -m rolle train ...`,
-which inherits that niceness, and tails the JSON lines the child writes with
+runner's low-priority thread (rolle.jobs) starts `python -m rolle train ...`, which takes
+the priority of background work (rolle.realtime.background_nice: nice 10 while the
+control loop is real-time, else SCHED_IDLE), and tails the JSON lines the child writes with
 `--progress` (rolle.train.feed) into the job's live fields. Everything the child writes
 goes into a private staging folder beside the models (`ModelStore.staging`): when the
 child ends well, the model is validated as an upload is and renamed into place with its
@@ -254,7 +255,7 @@ def run_training(job, argv: list[str], staged: Path, progress: Path, keep, after
             stdout=err,
             stderr=err,
             start_new_session=True,
-            env=parentdeath.child_env(idle=True),  # and gives way to the car at once
+            env=parentdeath.child_env(background=True),  # and gives way to the car at once
         )
     job.detail["pid"] = proc.pid
     log.info("training job %s: process %d", job.id, proc.pid)

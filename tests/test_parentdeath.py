@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from rolle import parentdeath
+from rolle import parentdeath, realtime
 from rolle.train.synthetic import write_road_run
 
 pytest.importorskip("torch")
@@ -75,12 +75,35 @@ def test_child_env_names_this_process():
     assert parentdeath.child_env({})[parentdeath.ENV] == str(os.getpid())
 
 
+PRIORITY = "from rolle import parentdeath; import os; parentdeath.from_env(); "
+PRIORITY += "print(os.sched_getscheduler(0), os.nice(0))"
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_IDLE is Linux's")
-@pytest.mark.parametrize("idle", [True, False])
-def test_a_child_asked_to_be_idle_takes_the_idle_policy_and_others_do_not(idle):
-    code = "from rolle import parentdeath; import os; parentdeath.from_env(); "
-    code += "print(os.sched_getscheduler(0))"
-    env = parentdeath.child_env(idle=idle)
+@pytest.mark.parametrize(
+    ("background", "loop_realtime", "expected"),
+    [
+        (True, False, (os.SCHED_IDLE, 0)),  # the lowest there is, beside a normal loop
+        (True, True, (os.SCHED_OTHER, 10)),  # beside a real-time loop: below the car, not starved
+        (False, True, (os.SCHED_OTHER, 0)),
+        (False, False, (os.SCHED_OTHER, 0)),
+    ],
+)
+def test_a_background_child_takes_the_priority_its_parent_chose_and_others_keep_theirs(
+    monkeypatch, background, loop_realtime, expected
+):
+    monkeypatch.setattr(realtime, "held", lambda: loop_realtime)
+    env = parentdeath.child_env(background=background)
+    out = subprocess.run([sys.executable, "-c", PRIORITY], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    policy, nice = map(int, out.stdout.split())
+    assert (policy, nice if policy != os.SCHED_IDLE else 0) == expected
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="niceness is per process here")
+def test_a_child_already_niced_lower_stays_there():
+    env = {**os.environ, parentdeath.NICE_ENV: "10"}
+    code = "import os; os.nice(15); " + PRIORITY
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert int(out.stdout) == (os.SCHED_IDLE if idle else os.SCHED_OTHER)
+    assert out.stdout.split() == [str(os.SCHED_OTHER), "15"]

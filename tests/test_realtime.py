@@ -78,6 +78,28 @@ def test_threads_and_processes_it_starts_run_at_normal_priority():
 
 
 @linux
+@allowed
+def test_background_work_is_niced_10_while_the_loop_is_real_time_and_19_otherwise():
+    def take_then_ask():
+        before = (realtime.held(), realtime.background_nice())
+        saved = realtime.take()
+        during = (realtime.held(), realtime.background_nice())
+        realtime.give_back(saved)
+        return before, during, (realtime.held(), realtime.background_nice())
+
+    assert in_thread(take_then_ask) == ((False, 19), (True, 10), (False, 19))
+
+
+def test_a_refused_policy_leaves_background_work_at_the_lowest(monkeypatch):
+    def refused(*_a):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refused)
+    assert realtime.take() is None
+    assert not realtime.held() and realtime.background_nice() == realtime.LOWEST_NICE
+
+
+@linux
 @unprivileged
 @pytest.mark.parametrize(("limit", "granted"), [(0, [False, False]), (1, [True, False])])
 def test_an_unprivileged_daemon_gets_exactly_what_its_rtprio_limit_grants(limit, granted):

@@ -9,6 +9,7 @@ import time
 
 import pytest
 
+from rolle import realtime
 from rolle.errors import UserError
 from rolle.jobs import JobBusy, Jobs
 
@@ -57,12 +58,17 @@ def test_a_job_runs_in_its_own_thread_and_ends_done_with_its_result():
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
-def test_the_job_thread_runs_at_the_lowest_priority_and_the_caller_keeps_its_own():
+@pytest.mark.parametrize(("loop_realtime", "nice"), [(False, 19), (True, 10)])
+def test_the_job_thread_runs_at_the_background_priority_and_the_caller_keeps_its_own(
+    monkeypatch, loop_realtime, nice
+):
+    # the lowest beside a normal control loop; nice 10 beside a real-time one
+    monkeypatch.setattr(realtime, "held", lambda: loop_realtime)
     mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
     jobs, seen = Jobs(), {}
     job = jobs.start("score", ("r",), stepper(1, seen=seen))
     wait_for(lambda: jobs.get(job.id)["state"] == "done")
-    assert seen["nice"] == 19
+    assert seen["nice"] == nice
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine
 
 

@@ -77,14 +77,26 @@ def stopped(pid: int) -> bool:
     return status["State"].split()[0] == "T" or bool(pending & 1 << (signal.SIGSTOP - 1))
 
 
-async def test_logs_are_parsed_in_a_child_process_at_the_lowest_priority(daemon):
-    long_log(daemon.daemon.data_dir, "long", 2000)
-    status, headers, body = await get(daemon, "/api/runs/long/log")
-    assert status == 200
-    assert json.loads(body)["frame"] == list(range(2000))
-    pid = reader(daemon).pid
-    assert pid is not None and pid != os.getpid()
-    assert os.sched_getscheduler(pid) == os.SCHED_IDLE
+@pytest.mark.parametrize("realtime", [True, False])
+async def test_logs_are_parsed_in_a_child_process_at_the_background_priority(
+    start_daemon, realtime
+):
+    # Below the car's threads either way: nice 10 beside a real-time control loop, where a
+    # busy machine must not starve the run view; SCHED_IDLE beside a normal one.
+    async with start_daemon(hw={"realtime": realtime}) as daemon:
+        long_log(daemon.daemon.data_dir, "long", 2000)
+        status, headers, body = await get(daemon, "/api/runs/long/log")
+        assert status == 200
+        assert json.loads(body)["frame"] == list(range(2000))
+        pid = reader(daemon).pid
+        assert pid is not None and pid != os.getpid()
+        if daemon.daemon.realtime:
+            assert (os.sched_getscheduler(pid), os.getpriority(os.PRIO_PROCESS, pid)) == (
+                os.SCHED_OTHER,
+                10,
+            )
+        else:
+            assert os.sched_getscheduler(pid) == os.SCHED_IDLE
 
 
 async def test_the_log_answer_keeps_its_format_gzip_or_not(daemon):

@@ -42,6 +42,7 @@ from test_autopilot import activate, upload
 from test_car_safety import gone, neutral
 from test_runs_review_api import finished_job, post_score
 
+from rolle import realtime
 from rolle.config import Config, PreprocessConfig
 from rolle.hw.camera import PatternCamera
 from rolle.modelstore import BUILTIN_DIR
@@ -402,6 +403,30 @@ def test_a_scoring_process_answers_batches_like_the_model_in_process():
         np.testing.assert_allclose(model.predict_batch(x), local.predict_batch(x), atol=1e-6)
         pid = model.process.pid
     assert gone(pid)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+@pytest.mark.parametrize(("loop_realtime", "nice"), [(True, 10), (False, 19)])
+def test_a_scoring_process_runs_at_the_background_niceness_not_that_added_to_its_thread(
+    tmp_path, monkeypatch, loop_realtime, nice
+):
+    # A job's thread is niced already; the model's process is at the background priority
+    # (10 beside a real-time loop, else 19), not at the thread's niceness plus that.
+    from rolle.modelstore import ModelStore
+
+    monkeypatch.setattr(realtime, "held", lambda: loop_realtime)
+    store = ModelStore(tmp_path)
+
+    def start_at_nice_5():
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 5)
+        with store.scorer(SHIPPED) as model:
+            return os.getpriority(os.PRIO_PROCESS, model.process.pid)
+
+    out: list[int] = []
+    worker = threading.Thread(target=lambda: out.append(start_at_nice_5()))
+    worker.start()
+    worker.join(60)
+    assert out == [nice]
 
 
 async def test_the_cpu_limit_per_frame_ends_a_loop_before_the_clock_does(hostile):

@@ -129,7 +129,11 @@ async def test_cancel_stops_the_low_priority_child_and_leaves_nothing(daemon):
         assert live["state"] == "running" and loop.time() < deadline, live
         await asyncio.sleep(0.05)
     pid = live["pid"]
-    if sys.platform.startswith("linux"):
+    if sys.platform.startswith("linux") and daemon.daemon.realtime:
+        # beside a real-time control loop, nice 10: below the car, not starved by a busy machine
+        assert os.getpriority(os.PRIO_PROCESS, pid) == 10
+        assert os.sched_getscheduler(pid) == os.SCHED_OTHER
+    elif sys.platform.startswith("linux"):
         assert os.getpriority(os.PRIO_PROCESS, pid) == 19
         # and, once started, the idle policy: it gives way to the car at once
         while os.sched_getscheduler(pid) != os.SCHED_IDLE:

@@ -5,8 +5,8 @@ loop for ever, and it can behave on whatever a validator shows it and turn on th
 frames of a real camera. So the daemon keeps every model out of its own process:
 
 - `client`: the daemon's side. A long-lived process per active model answers the
-  autopilot's frames; `scoring`: a scoring job gets a process of its own, at the
-  lowest priority.
+  autopilot's frames; `scoring`: a scoring job gets a process of its own, at a
+  background priority (rolle.realtime.background_nice).
 - `worker`: the process's entry point, which hardens it (dies with the daemon, its
   own memory limit, the kernel's first choice when memory runs short), then `serve`:
   validates the model and answers requests, with a CPU limit per frame.

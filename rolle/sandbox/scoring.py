@@ -1,6 +1,6 @@
 """A scoring job's model in its sandbox process: batches, blocking, from the job's thread.
 
-The job's thread decodes and preprocesses the run's frames (at the lowest priority) and
+The job's thread decodes and preprocesses the run's frames (at a background priority) and
 hands them over a batch at a time through the shared buffer; the model answers in its
 own process (`rolle.sandbox.client.ModelProcess`), niced too, with the sandbox's memory
 limit and its CPU limit per frame. A model that fails, runs out of memory or loops

@@ -7,7 +7,7 @@ the reply pipe, the shared buffer). In order, before the model is opened:
 
 1. it dies with the daemon (PR_SET_PDEATHSIG), is the kernel's first choice if memory
    runs out (oom_score_adj 1000), ignores SIGINT and SIGTERM (its life is the daemon's
-   to end), and takes the niceness asked for (19 for scoring);
+   to end), and takes the niceness asked for (a scoring job's: rolle.realtime.background_nice);
 2. after its imports, it may map only `memory_mb` more (RLIMIT_AS): a model that asks
    for more gets an allocation error here, never memory from the daemon;
 3. it validates the model (the all-zero input and camera-like frames) within
@@ -51,8 +51,8 @@ def _harden(spec: dict) -> None:
             f.write("1000")
     except OSError:
         pass
-    if spec.get("nice"):
-        os.nice(spec["nice"])
+    if spec.get("nice"):  # a niceness to be at, not to add: the parent may be niced already
+        os.nice(max(0, min(int(spec["nice"]), 19) - os.nice(0)))
 
 
 def main() -> int:
