@@ -10,13 +10,14 @@ from pathlib import Path
 
 import pytest
 
-from rolle.config import loads
+from rolle.config import Config, loads
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
 sys.path.insert(0, str(MODELS))
 
 import collect_runs  # noqa: E402
 import lap_ratios  # noqa: E402
+import sight_limit  # noqa: E402
 
 
 @pytest.mark.parametrize("seed", [1, 5, 102, 117])
@@ -63,3 +64,40 @@ def test_the_expert_against_itself_laps_at_a_ratio_of_one(tmp_path):
     assert row["lap_ratio"] == 1.0
     assert row["model"]["best_lap_s"] == row["expert"]["best_lap_s"] > 0
     assert result["passed"] is True
+
+
+def test_the_default_camera_sees_1_4_m_and_a_car_limited_by_it_tops_out_near_3_1_m_s():
+    lim = sight_limit.sight_limit(Config())
+    assert lim.sight_m == pytest.approx(1.40, abs=0.01)
+    # sqrt(v_bend^2 + 2 a d): slowed from it within sight, it takes the tightest bend
+    assert lim.speed_m_s**2 == pytest.approx(
+        lim.bend_speed_m_s**2 + 2 * lim.brake_m_s2 * 1.396, 1e-3
+    )
+    assert lim.speed_m_s == pytest.approx(3.14, abs=0.01)
+
+
+def test_a_camera_pitched_up_sees_further_and_a_wider_bend_allows_more_speed():
+    base = sight_limit.sight_limit(Config())
+    up = sight_limit.sight_limit(Config().replace(sim={"camera_pitch_deg": 12.0}))
+    assert up.sight_m > base.sight_m and up.speed_m_s > base.speed_m_s
+    wide = sight_limit.sight_limit(Config(), min_radius_m=2.0)
+    assert wide.bend_speed_m_s > base.bend_speed_m_s and wide.speed_m_s > base.speed_m_s
+
+
+@pytest.mark.parametrize("speed", [1.0, 3.14, 4.5])
+def test_the_throttle_for_a_top_speed_is_the_one_whose_steady_speed_it_is(speed):
+    from rolle.sim.car import CarParams
+    from rolle.sim.expert import SpeedProfile
+    from rolle.sim.track import load_track
+
+    cfg = Config()
+    throttle = sight_limit.throttle_for_speed(cfg, speed)
+    profile = SpeedProfile(load_track("oval"), CarParams.from_config(cfg), 1.0, 1.0)
+    assert profile.speed_at(throttle) == pytest.approx(speed, abs=1e-9)
+
+
+def test_a_bad_speed_list_is_one_line_and_runs_nothing():
+    cmd = [sys.executable, str(MODELS / "sight_limit.py"), "oval", "--speeds", "3,fast"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--speeds must be numbers" in proc.stderr.splitlines()[-1]
+    assert "| oval |" not in proc.stdout
