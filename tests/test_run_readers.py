@@ -19,6 +19,7 @@ import os
 import signal
 from pathlib import Path
 
+import aiohttp
 import pytest
 from helpers import wait_until
 from test_autopilot import keep_alive
@@ -44,8 +45,14 @@ def long_log(data_dir: Path, run_id: str, frames: int) -> Path:
 
 @contextlib.asynccontextmanager
 async def autonomous(d):
-    """The simulator's shipped model drives; the pilot's heartbeat keeps it going."""
+    """The simulator's shipped model drives; the pilot's heartbeat keeps it going.
+
+    Not before the camera's first frame: a daemon just started may still be building its
+    world (seconds on a busy machine), and the failsafe rightly ends autonomous mode at once."""
     ws = await d.ws()
+    async with asyncio.timeout(60):
+        while (await ws.receive()).type != aiohttp.WSMsgType.BINARY:
+            pass
     await ws.send_json({"type": "mode", "mode": "autonomous"})
     stop = asyncio.Event()
     alive = asyncio.create_task(keep_alive(ws, stop))
