@@ -171,7 +171,11 @@ async def measure_latency(
             # A new pilot after the first phase's disconnect centres the throttle first.
             await ws.send_str(json.dumps({"type": "drive", "steering": 0.0, "throttle": 0.0}))
             await ws.send_str(json.dumps({"type": "mode", "mode": "autonomous"}))
-            await asyncio.sleep(0.5)
+            # Within the command timeout (0.5 s): a pilot silent for longer is stopped, and
+            # a check at 0.5 s raced that failsafe.
+            deadline = time.perf_counter() + 0.3
+            while daemon.car.mode != "autonomous" and time.perf_counter() < deadline:
+                await asyncio.sleep(0.005)
             assert daemon.car.mode == "autonomous", "the car did not enter autonomous mode"
         kind = {"type": "drive", "takeover": True} if takeover else {"type": "drive"}
         for i in range(messages):
