@@ -1,17 +1,20 @@
 """A training job from the page against `rolle train` on the same data; prints medians.
 
     python bench/train_job.py [--rounds 3] [--samples 3200] [--frames 400] [--latency-rounds 3]
-        [--messages 1000] [--skip-throughput] [--sender-process]
+        [--messages 1000] [--skip-throughput] [--sender-process] [--autonomous]
 
 A and B interleaved, `--rounds` times each, on the same synthetic runs and recipe
 (1 epoch of `--samples` augmented samples, batch 64, no evaluation):
   A. `python -m rolle train ... --progress FILE` from a shell, at normal priority;
   B. `POST /api/train` on a simulator daemon running in this process (the camera, the
-     drive loop and the web server live), the child at nice 19.
+     drive loop and the web server live), the child at the background priority (nice 10
+     beside a real-time control loop, else SCHED_IDLE: rolle/realtime.py).
 Each reports the epoch's samples/s as `rolle train` measures it (its progress line).
 Then the car's control latency (websocket `drive` -> PCA9685 write, 4 viewers in another
 process, as bench/control_latency.py measures it, the daemon in its own thread) with no
-job, and while a training job runs, `--latency-rounds` times each, interleaved.
+job, and while a training job runs, `--latency-rounds` times each, interleaved. With
+`--autonomous`, takeover drives while the model drives, and the model's inference time
+(telemetry `inference_ms`) on every frame.
 Also the fraction of the CPU's FP32 peak the training uses: PilotNet is about 27 M
 multiply-adds forward per sample, training about 3x that (forward, and backward for
 inputs and weights), 2 FLOP each; --peak-gflops (default 190, this machine's AVX2 FP32
@@ -130,10 +133,16 @@ async def main_async(args) -> int:
 
 
 def latency_round(
-    daemon, url: str, messages: int, run_ids: list[str] | None, sender_process: bool = False
+    daemon,
+    url: str,
+    messages: int,
+    run_ids: list[str] | None,
+    sender_process: bool = False,
+    autonomous: bool = False,
 ) -> dict:
     """Control latency with 4 viewers; with `run_ids`, while a training job on them runs
-    (started first, measured once it trains, cancelled after)."""
+    (started first, measured once it trains, cancelled after). With `autonomous`, takeover
+    drives while the model drives, and the model's inference time on every frame."""
     import aiohttp
 
     headers = {"Authorization": f"Bearer {LATENCY_TOKEN}"}
@@ -146,7 +155,13 @@ def latency_round(
     job = None
     if run_ids:
         body = {"runs": run_ids, "epochs": 1, "samples_per_epoch": 10**6, "evaluate": False}
-        job = asyncio.run(job_call("POST", "/api/train", body))["job"]
+        deadline = time.monotonic() + 30
+        while "job" not in (answer := asyncio.run(job_call("POST", "/api/train", body))):
+            # busy while the last round's job ends or the car leaves autonomous mode
+            if answer.get("code") != "busy" or time.monotonic() > deadline:
+                raise SystemExit(f"the training job was refused: {answer}")
+            time.sleep(0.3)
+        job = answer["job"]
         deadline = time.monotonic() + 120
         while asyncio.run(job_call("GET", f"/api/jobs/{job}")).get("stage") != "training":
             if time.monotonic() > deadline:
@@ -154,8 +169,11 @@ def latency_round(
             time.sleep(0.3)
     est = messages * (0.11 if sender_process else 0.006) + 6
     view = start_viewers(url, 4, est)
+    inference: list[float] = []
     try:
-        if sender_process:
+        if autonomous:
+            lat = asyncio.run(measure_latency(daemon, messages, True, inference))
+        elif sender_process:
             lat = measure_latency_from_process(daemon, messages, 10.0)
         else:
             lat = asyncio.run(measure_latency(daemon, messages))
@@ -166,7 +184,11 @@ def latency_round(
             asyncio.run(job_call("DELETE", f"/api/jobs/{job}"))
             if state["state"] != "running":
                 raise SystemExit(f"the training job ended {state['state']} while measured")
-    return {"p50_ms": float(np.median(lat)), "p99_ms": percentile(lat, 99)}
+    out = {"p50_ms": float(np.median(lat)), "p99_ms": percentile(lat, 99)}
+    if inference:
+        out |= {"inference_p50_ms": float(np.median(inference))}
+        out |= {"inference_p99_ms": percentile(inference, 99)}
+    return out
 
 
 def latency_phase(args) -> dict:
@@ -184,15 +206,20 @@ def latency_phase(args) -> dict:
         )
         daemon, loop, thread = start_daemon_thread(cfg)
         url = f"http://127.0.0.1:{daemon.port}"
-        idle, training = [], []
+        kinds = {"no_job": None, "training": ids}
+        rounds: dict[str, list[dict]] = {k: [] for k in kinds}
         try:
             for i in range(args.latency_rounds):
-                sp = args.sender_process
-                idle.append(latency_round(daemon, url, args.messages, None, sp))
-                training.append(latency_round(daemon, url, args.messages, ids, sp))
+                for kind, run_ids in kinds.items():
+                    rounds[kind].append(
+                        latency_round(
+                            daemon, url, args.messages, run_ids, args.sender_process,
+                            args.autonomous,
+                        )
+                    )  # fmt: skip
                 print(
-                    f"latency round {i + 1}: p99 {idle[-1]['p99_ms']:.2f} ms without a job, "
-                    f"{training[-1]['p99_ms']:.2f} ms while one trains",
+                    f"latency round {i + 1}: "
+                    + "; ".join(f"{k} {describe(r[-1])}" for k, r in rounds.items()),
                     flush=True,
                 )
         finally:
@@ -200,17 +227,23 @@ def latency_phase(args) -> dict:
             thread.join(30)
             daemon.hw.close()
 
-    def med(rounds: list[dict], key: str) -> float:
-        return round(float(np.median([r[key] for r in rounds])), 3)
+    def med(runs: list[dict], key: str) -> float:
+        return round(float(np.median([r[key] for r in runs])), 3)
 
-    out = {k: {q: med(v, q) for q in ("p50_ms", "p99_ms")} for k, v in
-           (("no_job", idle), ("training", training))}  # fmt: skip
+    out = {k: {q: med(v, q) for q in v[0]} for k, v in rounds.items()}
     print(
-        f"control latency, medians of {args.latency_rounds} rounds: without a job p50 "
-        f"{out['no_job']['p50_ms']} ms, p99 {out['no_job']['p99_ms']} ms; while a training job "
-        f"runs p50 {out['training']['p50_ms']} ms, p99 {out['training']['p99_ms']} ms"
+        f"{'takeover drives in autonomous mode' if args.autonomous else 'control latency'}, "
+        f"medians of {args.latency_rounds} rounds: "
+        + "; ".join(f"{k} {describe(v)}" for k, v in out.items())
     )
     return out
+
+
+def describe(r: dict) -> str:
+    text = f"p50 {r['p50_ms']:.2f} ms, p99 {r['p99_ms']:.2f} ms"
+    if "inference_p99_ms" in r:
+        text += f" (inference p50 {r['inference_p50_ms']:.2f}, p99 {r['inference_p99_ms']:.2f} ms)"
+    return text
 
 
 def main() -> int:
@@ -229,6 +262,11 @@ def main() -> int:
         help="the drives from a client process of their own at 10 Hz (bench/control_latency.py's)",
     )
     ap.add_argument("--skip-throughput", action="store_true", help="the latency phase only")
+    ap.add_argument(
+        "--autonomous",
+        action="store_true",
+        help="latency of takeover drives and the model's inference while it drives itself",
+    )
     args = ap.parse_args()
     started = time.monotonic()
     code = 0 if args.skip_throughput else asyncio.run(main_async(args))
