@@ -88,9 +88,8 @@ class Job:
 
 
 class Jobs:
-    def __init__(self, keep: int = KEEP, nice: int | None = None) -> None:
+    def __init__(self, keep: int = KEEP) -> None:
         self.keep = keep
-        self.nice = nice  # None: realtime.background_nice() as each job starts
         self._jobs: OrderedDict[str, Job] = OrderedDict()
         self._lock = threading.Lock()
         self._threads: list[threading.Thread] = []
@@ -152,7 +151,7 @@ class Jobs:
         return job.as_dict()
 
     def _run(self, job: Job, work: Callable[[Job], dict]) -> None:
-        _lower_priority(realtime.background_nice() if self.nice is None else self.nice)
+        _lower_priority(realtime.background_nice())  # decided as each job starts
         try:
             job.gate()
             result = work(job)

@@ -399,7 +399,7 @@ def child_command(limits: ReaderLimits) -> tuple[list[str], dict[str, str]]:
     argv = [sys.executable, "-m", "rolle.readers", str(int(limits.memory_mb))]
     argv += [repr(float(limits.cpu_share)), repr(float(limits.burst_s))]
     env = {k: v for k, v in os.environ.items() if not k.startswith(("NOTIFY_", "WATCHDOG_"))}
-    env[parentdeath.NICE_ENV] = str(realtime.background_nice())  # decided now, by the daemon
+    env = parentdeath.child_env(env, background=True)  # its priority decided now, by the daemon
     package_root = str(Path(__file__).resolve().parents[1])  # rolle importable from a checkout
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [package_root, env.get("PYTHONPATH")]))
     env["MALLOC_ARENA_MAX"] = "2"
@@ -448,13 +448,12 @@ class CpuShare:
 
 def _background_priority() -> None:
     """The daemon's background priority (SCHED_IDLE where it sent none); killed with the
-    daemon, and first when memory runs out."""
-    nice = os.environ.get(parentdeath.NICE_ENV, "").strip()
-    parentdeath.background_priority(int(nice) if nice.isdigit() else realtime.LOWEST_NICE)
+    daemon (a stopped child must not outlive a killed one), and first when memory runs out."""
     with contextlib.suppress(OSError):
         with open("/proc/self/oom_score_adj", "w") as f:
             f.write("1000")
-    parentdeath.die_with_parent(os.getppid())  # a stopped child must not outlive a killed daemon
+    defaults = {parentdeath.ENV: str(os.getppid()), parentdeath.NICE_ENV: str(realtime.LOWEST_NICE)}
+    parentdeath.from_env({**defaults, **os.environ})
 
 
 def _limit_memory(memory_mb: int) -> None:
