@@ -33,12 +33,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from eval_tracks import evaluate
+from lap_ratios import config_text
 
 from rolle.config import Config, load
 from rolle.sim.camera import CameraModel
 from rolle.sim.car import CarParams, G
 from rolle.sim.expert import SpeedProfile
-from rolle.sim.track import random_track_data
+from rolle.sim.track import load_track, random_track_data
 
 # the tightest radius a random track may have (models/make_tracks.py's default too)
 MIN_RADIUS_M = inspect.signature(random_track_data).parameters["min_radius"].default
@@ -65,10 +66,10 @@ def sight_limit(cfg: Config, min_radius_m: float = MIN_RADIUS_M) -> SightLimit:
 
 
 def throttle_for_speed(cfg: Config, speed_m_s: float) -> float:
-    """The throttle whose steady speed on flat ground is `speed_m_s`, at max_forward 1."""
-    p = CarParams.from_config(cfg)
-    loss = p.rolling_resistance * G * p.speed_lag_s if p.dynamic else 0.0
-    return min(1.0, (speed_m_s + loss) / (p.top_speed_m_s + loss))
+    """The throttle whose steady speed on flat ground is `speed_m_s`, at max_forward 1
+    (the expert's own SpeedProfile.throttle_for; any track serves, the motor is the car's)."""
+    profile = SpeedProfile(load_track("oval"), CarParams.from_config(cfg), 1.0, 1.0)
+    return profile.throttle_for(speed_m_s)
 
 
 def main(argv=None) -> int:
@@ -108,11 +109,7 @@ def main(argv=None) -> int:
 
         def config_file(cap: float) -> str:
             path = Path(tmp) / f"cap-{cap:.4f}.toml"
-            path.write_text(
-                f"[autopilot]\nthrottle = {cap!r}\n[throttle]\nmax_forward = 1.0\n"
-                f"[sim]\nrandomize = {'true' if args.randomize else 'false'}\n",
-                encoding="utf-8",
-            )
+            path.write_text(config_text(cap, 1.0, args.randomize), encoding="utf-8")
             return str(path)
 
         who = [(name, "expert", config_file(cap)) for name, cap in caps]
